@@ -1,0 +1,84 @@
+"""Continuous-time control problems with a differentiable torch interface, as Gymnasium envs.
+
+Importing :mod:`pmp_agents` (or this module) registers the ids in :data:`ENV_IDS`::
+
+    import gymnasium as gym, pmp_agents
+    env = gym.make("Pendulum-cont", horizon=2.0, dt=0.02, observe_time=True)
+    problem = env.unwrapped.problem      # f, f_u, l, g, ∇g, H, u*(q, p), h(q, p), ...
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+
+from .core import ControlEnv, ControlProblem, resolve_problem
+from .lqr import LQRUnevenProblem, RiccatiSolution, solve_riccati
+from .problems import CartPoleProblem, MountainCarProblem, PendulumProblem, ScalarFormProblem
+from .rollout import Rollout, rollout
+from .substeps import measure_substeps
+
+__all__ = [
+    "ENV_IDS",
+    "CartPoleProblem",
+    "ControlEnv",
+    "ControlProblem",
+    "LQRUnevenProblem",
+    "MountainCarProblem",
+    "PendulumProblem",
+    "RiccatiSolution",
+    "Rollout",
+    "ScalarFormProblem",
+    "get_problem",
+    "make",
+    "measure_substeps",
+    "register_envs",
+    "resolve_problem",
+    "rollout",
+    "solve_riccati",
+]
+
+#: registered id -> problem class
+ENV_IDS: dict[str, type[ControlProblem]] = {
+    "Pendulum-cont": PendulumProblem,
+    "CartPole-cont": CartPoleProblem,
+    "MountainCar-cont": MountainCarProblem,
+    "LQR-uneven": LQRUnevenProblem,
+}
+
+
+def register_envs() -> None:
+    """Register :data:`ENV_IDS` with Gymnasium (idempotent; no ``max_episode_steps``)."""
+    for env_id, cls in ENV_IDS.items():
+        if env_id in gym.registry:
+            continue
+        gym.register(
+            id=env_id,
+            entry_point="pmp_agents.envs.core:ControlEnv",
+            kwargs={"problem": f"{cls.__module__}:{cls.__qualname__}"},
+        )
+
+
+def _check_id(env_id: str) -> None:
+    if env_id not in ENV_IDS:
+        raise ValueError(
+            f"unknown env id {env_id!r}; valid ids: {', '.join(ENV_IDS)}. To use your own "
+            "problem, pass a ControlEnv(YourProblem()) instead of an id."
+        )
+
+
+def make(env_id: str, **kwargs: Any) -> gym.Env:
+    """``gymnasium.make`` for the ids of this package, with an error listing the valid ids."""
+    _check_id(env_id)
+    register_envs()
+    return gym.make(env_id, **kwargs)
+
+
+def get_problem(env_id: str, **kwargs: Any) -> ControlProblem:
+    """The control problem behind ``env_id`` (kwargs as for :func:`make`)."""
+    _check_id(env_id)
+    return ENV_IDS[env_id](**kwargs)
+
+
+register_envs()

@@ -1,0 +1,1 @@
+"""Benchmarks: the side-by-side harness and throughput scripts."""
