@@ -1,0 +1,195 @@
+"""``python -m pmp_agents.benchmark`` (console script ``pmp-benchmark``).
+
+Examples::
+
+    # the full benchmark (all rows, the paper's 3 envs, seed 0) plus the docs page
+    python -m pmp_agents.benchmark --out results/full --docs docs/benchmarks.md
+    # a < 2 min smoke run
+    python -m pmp_agents.benchmark --quick --out results/quick
+    # MountainCar at a horizon where the task is solvable (the oracle needs 2 substeps there)
+    python -m pmp_agents.benchmark --env MountainCar-cont --horizon 200 --dt 1 --substeps 2
+    # a few rows, several seeds, a fixed budget of env queries per learner
+    python -m pmp_agents.benchmark --env Pendulum-cont --models zero,sac_time,neuralpmp,oracle \\
+        --seeds 0,1,2 --budget 20000
+    # regenerate results.md, the plots and the docs page from an earlier run
+    python -m pmp_agents.benchmark --from-json results/full/results.json --docs docs/benchmarks.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from pmp_agents.benchmark.harness import (
+    DEFAULT_CONTROL_MODES,
+    MODEL_GROUPS,
+    MODELS,
+    PAPER_ENVS,
+    QUICK_SETTINGS,
+    BenchmarkConfig,
+    EnvSpec,
+    load_results,
+    run_benchmark,
+)
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        return [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers such as 0,1,2; received {text!r}."
+        ) from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m pmp_agents.benchmark",
+        description="Side-by-side benchmark of NeuralPMP, Random Hamiltonian, PPO, SAC, zero/"
+        "random control and the optimal-control oracle under the paper's protocol, in the "
+        "true dynamics and (Hamiltonian rows) the learned flow.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("Examples::", 1)[1],
+    )
+    p.add_argument(
+        "--env",
+        action="append",
+        default=None,
+        metavar="ID[:T=..:dt=..:substeps=..]",
+        help="env(s) to run, repeatable or comma-separated (default: "
+        + ", ".join(PAPER_ENVS)
+        + "). Per-env problem kwargs after colons.",
+    )
+    p.add_argument(
+        "--models",
+        default="all",
+        help="rows, comma-separated keys or groups (default all). Keys: "
+        + ", ".join(MODELS)
+        + ". Groups: all, "
+        + ", ".join(MODEL_GROUPS)
+        + ".",
+    )
+    p.add_argument(
+        "--control-modes",
+        default=",".join(DEFAULT_CONTROL_MODES),
+        help="control modes of every Hamiltonian row ('default' = the model's own, 'all' = "
+        "every mode it offers); default %(default)s.",
+    )
+    p.add_argument("--seeds", type=_int_list, default=[0], help="training seeds, e.g. 0,1,2.")
+    p.add_argument(
+        "--budget",
+        type=int,
+        default=None,
+        help="env queries per learner (default: the tuned YAML / paper settings).",
+    )
+    p.add_argument("--horizon", type=float, default=None, help="T for every env without its own.")
+    p.add_argument("--dt", type=float, default=None, help="control interval for every env.")
+    p.add_argument("--substeps", type=int, default=None, help="RK4 substeps per interval.")
+    p.add_argument("--n-test", type=int, default=None, help="test states (default 2000).")
+    p.add_argument("--test-seed", type=int, default=0, help="seed of the test states.")
+    p.add_argument("--stats-seed", type=int, default=0, help="seed of the bootstrap draws.")
+    p.add_argument("--oracle-restarts", type=int, default=None)
+    p.add_argument("--oracle-iters", type=int, default=None, help="oracle iterations.")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke configuration (< 2 min): "
+        + ", ".join(f"{k}={v}" for k, v in QUICK_SETTINGS.items())
+        + " unless given explicitly.",
+    )
+    p.add_argument("--out", default="results", help="output folder (default ./results).")
+    p.add_argument(
+        "--docs",
+        default=None,
+        metavar="PATH",
+        help="also write the docs page there (PNGs under its folder/benchmarks/).",
+    )
+    p.add_argument("--strict", action="store_true", help="stop at the first failing row.")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1).")
+    p.add_argument("--no-tensorboard", action="store_true", help="skip TensorBoard runs.")
+    p.add_argument("--no-save-models", action="store_true", help="do not save trained models.")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr.")
+    p.add_argument(
+        "--from-json",
+        default=None,
+        metavar="RESULTS_JSON",
+        help="run nothing: regenerate results.md, plots (in --out, default the "
+        "JSON's folder) and --docs from an earlier results.json.",
+    )
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
+    envs_text = args.env or [",".join(PAPER_ENVS)]
+    specs = [
+        EnvSpec.parse(part, horizon=args.horizon, dt=args.dt, substeps=args.substeps)
+        for item in envs_text
+        for part in item.split(",")
+        if part.strip()
+    ]
+    cfg = BenchmarkConfig(
+        envs=specs,
+        models=[args.models],
+        control_modes=[m.strip() for m in args.control_modes.split(",") if m.strip()],
+        seeds=list(args.seeds),
+        budget=args.budget,
+        test_seed=args.test_seed,
+        stats_seed=args.stats_seed,
+        oracle_restarts=args.oracle_restarts,
+        oracle_max_iters=args.oracle_iters,
+        out=args.out,
+        docs=args.docs,
+        strict=args.strict,
+        threads=args.threads,
+        tensorboard=not args.no_tensorboard,
+        save_models=not args.no_save_models,
+        verbose=not args.quiet,
+    )
+    if args.n_test is not None:
+        cfg.n_test = args.n_test
+    if args.quick:
+        cfg.quick = True
+        cfg.__post_init__()
+    if cfg.n_test < 1:
+        raise SystemExit(f"--n-test must be >= 1; received {cfg.n_test}.")
+    cfg.model_keys()
+    return cfg
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status (1 if a row failed under ``--strict``)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    argv_list = list(sys.argv[1:] if argv is None else argv)
+    if args.from_json:
+        from pathlib import Path
+
+        from pmp_agents.benchmark.report import write_outputs
+
+        results = load_results(args.from_json)
+        out = Path(args.out) if "--out" in argv_list else Path(args.from_json).parent
+        paths = write_outputs(results, out, docs=args.docs, tensorboard=False)
+        for name, path in paths.items():
+            print(f"wrote {name}: {path}")
+        return 0
+    try:
+        cfg = config_from_args(args)
+    except ValueError as err:
+        parser.error(str(err))
+    results = run_benchmark(cfg, command=["python", "-m", "pmp_agents.benchmark", *argv_list])
+    from pmp_agents.benchmark.report import render_markdown
+
+    print(render_markdown(results))
+    failed = sum(not r.ok for e in results.envs for r in e.rows)
+    print(
+        f"wrote {cfg.out}/results.json, results.md, {len(results.envs)} PNG(s)"
+        + (f", {cfg.docs}" if cfg.docs else "")
+        + f" in {results.total_wall_time_s:.1f} s; {failed} failed row(s).",
+        file=sys.stderr,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,237 @@
+"""The benchmark harness: end to end, outputs, schema round trip, determinism, failures.
+
+The Hamiltonian rows run with a small stand-in model (same API as NeuralPMP: ``learn`` with
+phases, ``control_mode``/``CONTROL_MODES``, recurrent ``predict``, ``learned_flow``) so these
+tests check the harness itself in a few seconds; the real NeuralPMP and the SB3 rows run in
+the slow end-to-end test.
+"""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from pmp_agents.envs import get_problem, rollout
+
+from pmp_agents.benchmark import harness
+from pmp_agents.benchmark.__main__ import main
+from pmp_agents.benchmark.harness import (
+    BenchmarkConfig,
+    BenchmarkResults,
+    EnvSpec,
+    ModelSpec,
+    RowOutcome,
+    load_results,
+    parse_models,
+    register_model,
+    run_benchmark,
+)
+from pmp_agents.benchmark.report import render_markdown
+
+
+class FakeHamiltonianModel:
+    """NeuralPMP's benchmark-facing API with a hand-written feedback law and flow."""
+
+    CONTROL_MODES = ("costate_feedback", "open_loop")
+
+    def __init__(self, env, preset="ours", seed=0, tensorboard_log=None, verbose=0):
+        self.problem = env.unwrapped.problem
+        self.preset, self.seed = preset, seed
+        self.control_mode = "costate_feedback"
+        self.num_timesteps = 0
+        self.completed_phases = []
+        self.gain = 0.0
+
+    def learn(self, total_timesteps=None, phase="both", tb_log_name="x", **kw):
+        self.num_timesteps += int(total_timesteps or 100)
+        self.completed_phases.append(phase)
+        self.gain += 1.0
+        return self
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        obs = np.asarray(observation, dtype=np.float64)
+        sign = 1.0 if self.control_mode == "open_loop" else -1.0
+        u = np.clip(sign * 0.1 * self.gain * obs[:, :1], -2, 2).astype(np.float32)
+        k = np.zeros((len(obs), 1)) if state is None else state + 1
+        return u, k
+
+    def learned_flow(self, q0):
+        decay = torch.linspace(1.0, 0.5**self.gain, self.problem.num_steps + 1, dtype=q0.dtype)
+        q = q0[:, None, :] * decay[None, :, None]
+        return q, torch.zeros_like(q)
+
+    def save(self, path):
+        with open(path, "w") as fh:
+            fh.write("fake")
+
+
+def _zero_runner(ctx, keys):
+    u = torch.zeros(
+        ctx.q0.shape[0], ctx.problem.num_steps, ctx.problem.control_dim, dtype=ctx.q0.dtype
+    )
+    roll = rollout(ctx.problem, ctx.q0, controls=u)
+    return [RowOutcome.from_rollout(keys[0], roll, env_queries=0)]
+
+
+def _best_constant_runner(ctx, keys):
+    """A stand-in oracle: the best of a few constant controls, per state."""
+    best = None
+    for c in np.linspace(-1, 1, 5):
+        u = torch.full((ctx.q0.shape[0], ctx.problem.num_steps, 1), float(c), dtype=torch.float64)
+        roll = rollout(ctx.problem, ctx.q0, controls=u)
+        best = roll if best is None or roll.total_cost.mean() < best.total_cost.mean() else best
+    return [RowOutcome.from_rollout("oracle", best, train_time_s=0.01)]
+
+
+def _broken_runner(ctx, keys):
+    raise ImportError("stand-in row that is not available yet")
+
+
+@pytest.fixture
+def standins(monkeypatch):
+    """Stand-in zero/oracle/broken rows and the fake Hamiltonian model."""
+    monkeypatch.setattr(harness, "MODELS", dict(harness.MODELS))
+    monkeypatch.setattr(harness, "FAMILIES", dict(harness.FAMILIES))
+    monkeypatch.setattr(harness, "_neuralpmp_cls", lambda: FakeHamiltonianModel)
+    register_model(ModelSpec("test_zero", "Stand-in zero", "test_zero", seeded=False), _zero_runner)
+    register_model(ModelSpec("test_broken", "Stand-in broken", "test_broken"), _broken_runner)
+    harness.FAMILIES["oracle"] = _best_constant_runner
+    # the report module imported MODELS by name: keep it in sync
+    import pmp_agents.benchmark.report as report
+
+    monkeypatch.setattr(report, "MODELS", harness.MODELS)
+
+
+def _config(tmp_path, models, **kw):
+    base = dict(
+        envs=["Pendulum-cont"],
+        models=models,
+        n_test=40,
+        n_replicates=200,
+        n_resamples=400,
+        out=str(tmp_path / "out"),
+        verbose=False,
+        tensorboard=False,
+    )
+    base.update(kw)
+    return BenchmarkConfig(**base)
+
+
+HAM_MODELS = ["random_hamiltonian", "neuralpmp_phase1", "neuralpmp"]
+
+
+def test_rows_metrics_gap_and_failure(tmp_path, standins):
+    cfg = _config(tmp_path, ["test_zero", "test_broken", "oracle", *HAM_MODELS])
+    res = run_benchmark(cfg, write=False)
+    rows = {r.name: r for r in res.envs[0].rows}
+    # each Hamiltonian model gives one row per control mode ("default" = its own)
+    assert "NeuralPMP [costate_feedback]" in rows and "NeuralPMP [open_loop]" in rows
+    assert "NeuralPMP-phase1 [open_loop]" in rows and "Random Hamiltonian [open_loop]" in rows
+    broken = rows["Stand-in broken"]
+    assert broken.status == "failed" and "not available yet" in broken.error
+    assert "ImportError" in broken.traceback
+    zero, oracle = rows["Stand-in zero"], rows["Oracle (trajectory optimisation)"]
+    # the same test states for every row: identical eval cost at t = 0
+    t0 = {r.true_dynamics["eval_cost"].mean[0] for r in rows.values() if r.ok}
+    assert len(t0) == 1
+    problem = get_problem("Pendulum-cont")
+    q0 = problem.sample_initial_states(40, "test", np.random.default_rng(0))
+    assert t0.pop() == pytest.approx(float(problem.eval_cost(q0).mean()))
+    j0, js = zero.mean_total_cost, oracle.mean_total_cost
+    assert zero.optimality_gap == pytest.approx(j0 / js - 1) and oracle.optimality_gap == 0.0
+    # learned flow only for Hamiltonian rows; shared by the modes of one model
+    assert zero.learned_flow is None and oracle.env_queries is None
+    full = rows["NeuralPMP [open_loop]"]
+    flow_qT = FakeHamiltonianModel.learned_flow(
+        type("M", (), {"gain": 2.0, "problem": problem})(), q0
+    )[0][:, -1]
+    expected = float(problem.eval_cost(flow_qT).mean())
+    assert full.learned_flow["eval_cost"].mean[-1] == pytest.approx(expected)
+    assert rows["NeuralPMP [costate_feedback]"].learned_flow == full.learned_flow
+    # phase 1 and the full model come from one training; env queries = phase-1 queries
+    assert rows["NeuralPMP-phase1 [open_loop]"].env_queries == 100
+    assert full.env_queries == 100 and full.extra["completed_phases"] == ["forward", "backward"]
+    assert rows["Random Hamiltonian [open_loop]"].env_queries == 0
+    md = render_markdown(res)
+    assert "FAILED: ImportError: stand-in row that is not available yet" in md
+    assert "**Learned flow**" in md and "paper Table 1" in md
+    # --strict re-raises the failing row
+    with pytest.raises(ImportError):
+        run_benchmark(_config(tmp_path, ["test_broken"], strict=True), write=False)
+
+
+def test_results_json_round_trip(tmp_path, standins):
+    cfg = _config(tmp_path, ["test_zero", "test_broken", "neuralpmp"], seeds=[0, 1])
+    res = run_benchmark(cfg, write=False)
+    path = res.save(tmp_path / "r.json")
+    raw = json.loads(path.read_text())
+    assert raw["schema"] == "pmp-agents-benchmark/1"
+    assert raw["protocol"]["n_test_states"] == 40 and raw["protocol"]["seeds"] == [0, 1]
+    assert raw["versions"]["torch"] and raw["versions"]["numpy"] == np.__version__
+    back = load_results(path)
+    assert back.to_dict() == raw
+    assert back == BenchmarkResults.from_dict(res.to_dict())
+    assert [r.name for r in back.envs[0].rows] == [r.name for r in res.envs[0].rows]
+    raw["schema"] = "something-else"
+    (tmp_path / "bad.json").write_text(json.dumps(raw))
+    with pytest.raises(ValueError, match="schema"):
+        load_results(tmp_path / "bad.json")
+
+
+def test_same_seed_same_table(tmp_path, standins):
+    models = ["test_zero", "oracle", "neuralpmp"]
+    a = run_benchmark(_config(tmp_path, models), write=False)
+    b = run_benchmark(_config(tmp_path, models), write=False)
+    assert render_markdown(a, timings=False) == render_markdown(b, timings=False)
+    c = run_benchmark(_config(tmp_path, models, stats_seed=1), write=False)
+    assert render_markdown(a, timings=False) != render_markdown(c, timings=False)
+
+
+def test_cli_writes_all_outputs_and_regenerates(tmp_path, standins, capsys):
+    out, docs = tmp_path / "out", tmp_path / "docs" / "benchmarks.md"
+    argv = [
+        "--env",
+        "Pendulum-cont",
+        "--models",
+        "test_zero,oracle,neuralpmp",
+        "--quick",
+        "--n-test",
+        "30",
+        "--out",
+        str(out),
+        "--docs",
+        str(docs),
+        "--quiet",
+    ]
+    assert main(argv) == 0
+    for name in ("results.json", "results.md", "Pendulum-cont.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert list((out / "tensorboard" / "eval").rglob("events.out.tfevents*"))
+    assert (docs.parent / "benchmarks" / "Pendulum-cont.png").exists()
+    text = docs.read_text()
+    assert "Why the two metrics differ" in text and "benchmarks/Pendulum-cont.png" in text
+    res = load_results(out / "results.json")
+    assert res.config.quick and res.config.n_test == 30 and res.config.budget == 1000
+    assert res.command[-1] == "--quiet"
+    # regenerating from the JSON rewrites the same tables without running anything
+    (out / "results.md").unlink()
+    assert main(["--from-json", str(out / "results.json")]) == 0
+    assert "Stand-in zero" in (out / "results.md").read_text()
+
+
+def test_env_spec_and_model_parsing():
+    spec = EnvSpec.parse("MountainCar-cont:T=200:dt=1:substeps=2")
+    assert spec.env_kwargs == {"horizon": 200.0, "dt": 1.0, "substeps": 2}
+    assert spec.key == "MountainCar-cont (T=200, dt=1, substeps=2)"
+    assert spec.slug == "MountainCar-cont_T200_dt1_sub2" and not spec.is_paper_setting()
+    assert EnvSpec.parse("Pendulum-cont", dt=0.05).is_paper_setting()
+    assert EnvSpec.parse("CartPole-cont:dt=0.1", horizon=2).env_kwargs == {"horizon": 2, "dt": 0.1}
+    with pytest.raises(ValueError, match="valid ids"):
+        EnvSpec.parse("Pendulum-v1")
+    with pytest.raises(ValueError, match="key=value"):
+        EnvSpec.parse("Pendulum-cont:gravity=3")
+    assert parse_models("sb3") == ["ppo", "ppo_time", "sac", "sac_time"]
+    assert parse_models(["oracle,zero"]) == ["zero", "oracle"]  # registry order
+    assert len(parse_models("all")) == len(harness.MODELS)
+    with pytest.raises(ValueError, match="valid"):
+        parse_models("dqn")
