@@ -208,25 +208,39 @@ class ControlProblem:
     def optimal_control(self, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """``u*(q, p) = argmin_{u ∈ box} H(q, p, u)`` → ``[B, m]``.
 
-        Exact when ``control_weights`` is set (control-affine ``f``, quadratic control cost):
-        ``u* = clip(−½ R⁻¹ f_uᵀ p)`` with ``f_u`` taken at ``u = 0`` (inside the box, where a
-        clip in ``f`` has slope 1); a zero weight gives the bang-bang minimiser of the linear
-        term. Otherwise a numeric box-constrained minimiser (grid search, then projected
-        gradient steps), returned detached (the envelope theorem makes ``h``'s gradients
-        exact without differentiating through it).
+        Exact when ``control_weights`` is set (control-affine ``f``, quadratic control cost
+        ``Σ R_i u_i²``): ``u* = clip(−½ R⁻¹ f_uᵀ p)`` with ``f_u`` taken at the centre of the
+        box (an interior ``u``, where a clip inside ``f`` has slope 1); a zero weight ``R_i``
+        gives the bang-bang minimiser of the linear term (``u_i = low`` if ``(f_uᵀp)_i > 0``,
+        ``high`` if ``< 0``, the box point nearest 0 if ``= 0``). The result is
+        differentiable in ``q`` and ``p`` (zero slope where the box is active). Otherwise a
+        numeric box-constrained minimiser (grid search, then projected sign-gradient steps),
+        returned detached (the envelope theorem keeps ``h``'s first derivatives exact).
         """
-        if self.control_weights is not None:
-            zero = torch.zeros(q.shape[0], self.control_dim, dtype=q.dtype, device=q.device)
-            fu = self.dynamics_jacobian_u(q, zero)  # [B, n, m]
-            b = torch.einsum("bnm,bn->bm", fu, p)  # coefficient of u in p·f
-            r = torch.as_tensor(self.control_weights, dtype=q.dtype, device=q.device)
-            low, high = self.control_bounds(q)
-            safe_r = torch.where(r > 0, r, torch.ones_like(r))
-            interior = -0.5 * b / safe_r
-            bang = torch.where(b > 0, low, torch.where(b < 0, high, torch.zeros_like(b)))
-            u = torch.where(r > 0, interior, bang)
-            return torch.maximum(torch.minimum(u, high), low)
-        return self._numeric_optimal_control(q.detach(), p.detach())
+        if self.control_weights is None:
+            return self._numeric_optimal_control(q.detach(), p.detach())
+        low, high = self.control_bounds(q)
+        centre = (0.5 * (low + high)).expand(q.shape[0], self.control_dim)
+        b = self._control_coefficient(q, p, centre)  # [B, m]: f_uᵀ p, the slope of p·f in u
+        r = torch.as_tensor(self.control_weights, dtype=q.dtype, device=q.device)
+        safe_r = torch.where(r > 0, r, torch.ones_like(r))
+        interior = -0.5 * b / safe_r
+        bang = torch.where(b > 0, low, torch.where(b < 0, high, torch.zeros_like(b)))
+        u = torch.where(r > 0, interior, bang)
+        return torch.maximum(torch.minimum(u, high), low)
+
+    def _control_coefficient(self, q: torch.Tensor, p: torch.Tensor, u: torch.Tensor):
+        """``f_u(q, u)ᵀ p`` → ``[B, m]``: an analytic :meth:`dynamics_jacobian_u` if the
+        problem overrides it, else one vector-Jacobian product (one backward pass)."""
+        if type(self).dynamics_jacobian_u is not ControlProblem.dynamics_jacobian_u:
+            return torch.einsum("bnm,bn->bm", self.dynamics_jacobian_u(q, u), p)
+        with torch.enable_grad():
+            create = q.requires_grad or p.requires_grad
+            uu = u.detach().requires_grad_(True)
+            (b,) = torch.autograd.grad(
+                (p * self.dynamics(q, uu)).sum(), uu, create_graph=create, allow_unused=True
+            )
+        return torch.zeros_like(uu) if b is None else b
 
     def _numeric_optimal_control(self, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         low, high = self.control_bounds(q)
@@ -418,6 +432,8 @@ class ControlEnv(gym.Env):
         self._k = 0
         self._last_u: np.ndarray | None = None
         self._renderer: gym.Env | None = None
+        self._window: Any = None
+        self._clock: Any = None
         fps = round(1.0 / float(self._durations.mean())) if pb.integrator == "rk4" else 4
         self.metadata = {**self.metadata, "render_fps": max(1, min(60, fps))}
 
@@ -481,25 +497,37 @@ class ControlEnv(gym.Env):
                 "of shape (n,)) and/or 'split' ('train' or 'test')."
             )
         n = self.problem.state_dim
+        split = options.get("split", "train")
+        if split not in SPLITS:
+            raise ValueError(
+                f"options['split'] must be one of {SPLITS}; received {split!r}. To fix, pass "
+                "reset(options={'split': 'test'}) or leave it out for the train split."
+            )
         if options.get("state") is not None:
             q0 = np.asarray(options["state"])
             if q0.dtype.kind not in "fiu":
                 raise TypeError(
-                    f"options['state'] must be real numbers; received dtype {q0.dtype}."
+                    f"options['state'] must be real numbers of shape ({n},); received dtype "
+                    f"{q0.dtype}. To fix, pass e.g. np.zeros({n})."
                 )
-            q0 = q0.astype(np.float64).reshape(-1)
-            if q0.shape != (n,):
+            q0 = q0.astype(np.float64)
+            if q0.size != n or (q0.ndim > 1 and max(q0.shape) != n):
                 raise ValueError(
                     f"options['state'] must have shape ({n},); received shape {q0.shape}."
                 )
+            q0 = q0.reshape(n)
             if not np.all(np.isfinite(q0)):
                 raise ValueError(f"options['state'] must be finite; received {q0.tolist()}.")
         else:
-            split = options.get("split", "train")
-            if split not in SPLITS:
-                raise ValueError(f"options['split'] must be one of {SPLITS}; received {split!r}.")
             sample = self.problem.sample_initial_states(1, split, self.np_random)
-            q0 = np.asarray(torch.as_tensor(sample).detach().cpu(), dtype=np.float64).reshape(n)
+            q0 = np.asarray(torch.as_tensor(sample).detach().cpu(), dtype=np.float64)
+            if q0.shape != (1, n) or not np.all(np.isfinite(q0)):
+                raise ValueError(
+                    f"{type(self.problem).__name__}.sample_initial_states(1, {split!r}, rng) "
+                    f"must return finite values of shape [1, {n}]; received {q0.tolist()} of "
+                    f"shape {q0.shape}."
+                )
+            q0 = q0.reshape(n)
         self._state = q0
         self._k = 0
         self._last_u = None
@@ -509,17 +537,28 @@ class ControlEnv(gym.Env):
 
     def step(self, action: Any):
         if self._state is None:
-            raise RuntimeError("call reset() before step().")
+            raise RuntimeError("step() was called before reset(); call env.reset(seed=...) first.")
         if self._k >= len(self._durations):
             raise RuntimeError(
-                f"the episode ended at t = T = {self.problem.horizon}; call reset() to start anew."
+                f"step() was called after the episode ended at t = T = {self.problem.horizon} "
+                f"({len(self._durations)} steps, terminated=True); call env.reset() to start a "
+                "new episode."
             )
         u = self._validate_action(action)
-        q, running, ev = self.problem._step_single(self._state, u, float(self._durations[self._k]))
-        if not np.all(np.isfinite(q)):
+        try:
+            q, running, ev = self.problem._step_single(
+                self._state, u, float(self._durations[self._k])
+            )
+        except (OverflowError, ZeroDivisionError, ValueError) as err:
+            if isinstance(err, ValueError) and "math domain" not in str(err):
+                raise
+            q, running, ev = np.full_like(self._state, np.nan), math.nan, math.nan
+        if not (np.all(np.isfinite(q)) and math.isfinite(running)):
             raise FloatingPointError(
-                f"the dynamics produced a non-finite state {q.tolist()} from "
-                f"{self._state.tolist()} with action {u.tolist()}."
+                f"the dynamics produced a non-finite state {q.tolist()} (running cost "
+                f"{running}) from state {self._state.tolist()} with action {u.tolist()} at t = "
+                f"{self._grid[self._k]}. The state has diverged: reset() the env, and check the "
+                "problem's dynamics for overflow at such states."
             )
         self._state, self._last_u = q, u
         self._k += 1
@@ -542,25 +581,57 @@ class ControlEnv(gym.Env):
             raise RuntimeError("call reset() before render().")
         if self.problem.render_env_id is None:
             frame = _draw_position_frame(self._state, self._grid[self._k] / self.problem.horizon)
-            return frame if self.render_mode == "rgb_array" else None
+            if self.render_mode == "rgb_array":
+                return frame
+            self._show_frame(frame)
+            return None
         if self._renderer is None:
             self._renderer = gym.make(self.problem.render_env_id, render_mode=self.render_mode)
             self._renderer.reset(seed=0)
         self.problem.render_state(self._renderer, self._state, self._last_u)
         return self._renderer.render()
 
+    def _show_frame(self, frame: np.ndarray) -> None:
+        """Human mode for problems without a Gymnasium renderer: a pygame window."""
+        try:
+            import pygame
+        except ImportError as err:  # pragma: no cover - depends on the install
+            raise gym.error.DependencyNotInstalled(
+                'pygame is not installed; run `pip install "pmp-agents[render]"`.'
+            ) from err
+        if self._window is None:
+            pygame.display.init()
+            self._window = pygame.display.set_mode((frame.shape[1], frame.shape[0]))
+            self._clock = pygame.time.Clock()
+        self._window.blit(pygame.surfarray.make_surface(frame.swapaxes(0, 1)), (0, 0))
+        pygame.event.pump()
+        pygame.display.flip()
+        self._clock.tick(self.metadata["render_fps"])
+
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        if self._window is not None:
+            import pygame
+
+            pygame.display.quit()
+            pygame.quit()
+            self._window = None
 
 
 def _draw_position_frame(q: np.ndarray, frac: float, size: int = 200) -> np.ndarray:
-    """A minimal RGB drawing for problems without a Gymnasium renderer: a dot at ``q[0]``."""
+    """A minimal RGB drawing for problems without a Gymnasium renderer.
+
+    A red dot at ``q[0]`` on a horizontal axis (``±4`` across the frame, a tick at 0) and a
+    blue progress bar of ``t/T`` at the bottom; ``[size, size, 3]`` uint8.
+    """
     img = np.full((size, size, 3), 255, dtype=np.uint8)
     mid = size // 2
     img[mid, :, :] = 0
-    x = int(np.clip(mid + float(q[0]) * size / 8.0, 2, size - 3))
+    img[mid - 6 : mid + 7, mid] = 0
+    x0 = float(q[0]) if np.isfinite(q[0]) else 0.0
+    x = int(np.clip(mid + x0 * size / 8.0, 4, size - 5))
     img[mid - 4 : mid + 5, x - 4 : x + 5] = (200, 30, 30)
-    img[size - 6 :, : int(frac * (size - 1)) + 1] = (30, 30, 200)
+    img[size - 6 :, : int(np.clip(frac, 0.0, 1.0) * (size - 1)) + 1] = (30, 30, 200)
     return img

@@ -8,7 +8,7 @@ from typing import ClassVar
 import numpy as np
 import torch
 
-from .problems import ScalarFormProblem, _check_split, _uniform
+from .problems import ScalarFormProblem, _check_split, _clip_slope, _uniform
 
 __all__ = ["LQRUnevenProblem", "RiccatiSolution", "solve_riccati"]
 
@@ -56,8 +56,8 @@ class LQRUnevenProblem(ScalarFormProblem):
                 "LQR-uneven is discrete-time on its grid: it takes no dt or substeps; "
                 "pass grid=[0, t_1, ..., T] to change the steps."
             )
-        if r < 0 or s < 0:
-            raise ValueError(f"r and s must be >= 0; received r={r}, s={s}.")
+        if not (np.isfinite(r) and np.isfinite(s) and r >= 0 and s >= 0):
+            raise ValueError(f"r and s must be finite and >= 0; received r={r}, s={s}.")
         self.r, self.s = float(r), float(s)
         self._grid = grid_arr
         super().__init__(horizon=float(grid_arr[-1]), dt=float(grid_arr[-1]), substeps=1)
@@ -77,6 +77,10 @@ class LQRUnevenProblem(ScalarFormProblem):
 
     def _f(self, q, u, ops):
         return (ops.clip(u[0], -10.0, 10.0),)
+
+    def dynamics_jacobian_u(self, q, u):
+        """Analytic ``f_u = clip'(u)`` → ``[B, 1, 1]``."""
+        return _clip_slope(u, -10.0, 10.0)[:, :, None]
 
     def _l(self, q, u, ops):
         return 0.5 * (q[0] ** 2 + self.r * ops.clip(u[0], -10.0, 10.0) ** 2)

@@ -115,6 +115,11 @@ class ScalarFormProblem(ControlProblem):
         return float(self._eval(tuple(float(v) for v in q), _MathOps))
 
 
+def _clip_slope(u: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    """``d clip(u, lo, hi) / du`` as torch's ``clamp`` backward defines it (1 on ``[lo, hi]``)."""
+    return ((u >= lo) & (u <= hi)).to(u.dtype)
+
+
 def _uniform(rng: np.random.Generator | None, n: int, low, high) -> np.ndarray:
     rng = np.random.default_rng() if rng is None else rng
     return rng.uniform(
@@ -150,6 +155,11 @@ class PendulumProblem(ScalarFormProblem):
 
     def _l(self, q, u, ops):
         return ops.clip(u[0], -2.0, 2.0) ** 2 + self._g(q, ops)
+
+    def dynamics_jacobian_u(self, q, u):
+        """Analytic ``f_u = (0, 3·clip'(u))ᵀ`` → ``[B, 2, 1]``."""
+        slope = _clip_slope(u[:, 0], -2.0, 2.0)
+        return torch.stack([torch.zeros_like(slope), 3.0 * slope], dim=1)[:, :, None]
 
     def _g(self, q, ops):
         return (ops.wrap(q[0]) + math.pi / 2) ** 2
@@ -202,6 +212,18 @@ class CartPoleProblem(ScalarFormProblem):
         xacc = temp - pml * thacc * c / total
         return xdot, xacc, thdot, thacc
 
+    def dynamics_jacobian_u(self, q, u):
+        """Analytic ``f_u`` of the Gym CartPole equations → ``[B, 4, 1]``."""
+        th = q[:, 2]
+        total = self.masscart + self.masspole
+        pml = self.masspole * self.half_length
+        c = torch.cos(th)
+        dtemp = self.force_mag * _clip_slope(u[:, 0], -1.0, 1.0) / total
+        dthacc = -c * dtemp / (self.half_length * (4.0 / 3.0 - self.masspole * c**2 / total))
+        dxacc = dtemp - pml * dthacc * c / total
+        zero = torch.zeros_like(dtemp)
+        return torch.stack([zero, dxacc, zero, dthacc], dim=1)[:, :, None]
+
     def _l(self, q, u, ops):
         return 0.5 * ops.clip(u[0], -1.0, 1.0) ** 2
 
@@ -238,6 +260,11 @@ class MountainCarProblem(ScalarFormProblem):
     def _f(self, q, u, ops):
         x, v = q
         return v, 0.0015 * ops.clip(u[0], -1.0, 1.0) - 0.0025 * ops.cos(3.0 * x)
+
+    def dynamics_jacobian_u(self, q, u):
+        """Analytic ``f_u = (0, 0.0015·clip'(u))ᵀ`` → ``[B, 2, 1]``."""
+        slope = _clip_slope(u[:, 0], -1.0, 1.0)
+        return torch.stack([torch.zeros_like(slope), 0.0015 * slope], dim=1)[:, :, None]
 
     def _l(self, q, u, ops):
         return 0.1 * ops.clip(u[0], -1.0, 1.0) ** 2 + self._g(q, ops)
