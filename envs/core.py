@@ -287,17 +287,18 @@ class ControlProblem:
         if self.integrator == "euler":
             return q + duration * self.dynamics(q, u), duration * self.running_cost(q, u)
         h = duration / self.substeps
+        half, sixth = 0.5 * h, h / 6.0
         cost = torch.zeros(q.shape[0], dtype=q.dtype, device=q.device)
         for _ in range(self.substeps):
             k1, c1 = self.dynamics(q, u), self.running_cost(q, u)
-            q2 = q + 0.5 * h * k1
+            q2 = q + half * k1
             k2, c2 = self.dynamics(q2, u), self.running_cost(q2, u)
-            q3 = q + 0.5 * h * k2
+            q3 = q + half * k2
             k3, c3 = self.dynamics(q3, u), self.running_cost(q3, u)
             q4 = q + h * k3
             k4, c4 = self.dynamics(q4, u), self.running_cost(q4, u)
-            q = q + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            cost = cost + (h / 6.0) * (c1 + 2.0 * c2 + 2.0 * c3 + c4)
+            q = q + sixth * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            cost = cost + sixth * (c1 + 2.0 * c2 + 2.0 * c3 + c4)
         return q, cost
 
     def _step_single(self, q: np.ndarray, u: np.ndarray, duration: float):
@@ -428,6 +429,9 @@ class ControlEnv(gym.Env):
         self.observation_space = spaces.Box(low=low, high=high, dtype=np.float32)
         self._grid = pb.time_grid
         self._durations = np.diff(self._grid)
+        self._grid_list: list[float] = self._grid.tolist()
+        self._duration_list: list[float] = self._durations.tolist()
+        self._n_steps = len(self._duration_list)
         self._state: np.ndarray | None = None
         self._k = 0
         self._last_u: np.ndarray | None = None
@@ -474,7 +478,7 @@ class ControlEnv(gym.Env):
                 f"shape {arr.shape}. To fix, reshape it to ({m},)."
             )
         arr = arr.astype(np.float64).reshape(m)
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             raise ValueError(f"action must be finite; received {arr.tolist()}.")
         return arr
 
@@ -483,7 +487,7 @@ class ControlEnv(gym.Env):
             "eval_cost": ev,
             "running_cost": running,
             "terminal_cost": terminal,
-            "t": float(self._grid[self._k]),
+            "t": self._grid_list[self._k],
         }
 
     # ------------------------------------------------------------------ gym API
@@ -546,14 +550,12 @@ class ControlEnv(gym.Env):
             )
         u = self._validate_action(action)
         try:
-            q, running, ev = self.problem._step_single(
-                self._state, u, float(self._durations[self._k])
-            )
+            q, running, ev = self.problem._step_single(self._state, u, self._duration_list[self._k])
         except (OverflowError, ZeroDivisionError, ValueError) as err:
             if isinstance(err, ValueError) and "math domain" not in str(err):
                 raise
             q, running, ev = np.full_like(self._state, np.nan), math.nan, math.nan
-        if not (np.all(np.isfinite(q)) and math.isfinite(running)):
+        if not (np.isfinite(q).all() and math.isfinite(running)):
             raise FloatingPointError(
                 f"the dynamics produced a non-finite state {q.tolist()} (running cost "
                 f"{running}) from state {self._state.tolist()} with action {u.tolist()} at t = "
@@ -562,7 +564,7 @@ class ControlEnv(gym.Env):
             )
         self._state, self._last_u = q, u
         self._k += 1
-        terminated = self._k == len(self._durations)
+        terminated = self._k == self._n_steps
         terminal = self.problem._terminal_single(q) if terminated else 0.0
         reward = -(running + terminal)
         if self.render_mode == "human":

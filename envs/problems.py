@@ -84,35 +84,36 @@ class ScalarFormProblem(ControlProblem):
     # float fast path (same formulas, same RK4 as integrate_interval) -------------------
     def _step_single(self, q: np.ndarray, u: np.ndarray, duration: float):
         f, l, ops = self._f, self._l, _MathOps
-        x = tuple(float(v) for v in q)
-        uu = tuple(float(v) for v in u)
+        x = q.tolist()
+        uu = u.tolist()
         cost = 0.0
         if self.integrator == "euler":
             dx = f(x, uu, ops)
             cost = duration * l(x, uu, ops)
-            x = tuple(a + duration * b for a, b in zip(x, dx))
+            x = [a + duration * b for a, b in zip(x, dx)]
         else:
             h = duration / self.substeps
+            half, sixth = 0.5 * h, h / 6.0  # the same products as integrate_interval's
             for _ in range(self.substeps):
                 k1, c1 = f(x, uu, ops), l(x, uu, ops)
-                x2 = tuple(a + 0.5 * h * b for a, b in zip(x, k1))
+                x2 = [a + half * b for a, b in zip(x, k1)]
                 k2, c2 = f(x2, uu, ops), l(x2, uu, ops)
-                x3 = tuple(a + 0.5 * h * b for a, b in zip(x, k2))
+                x3 = [a + half * b for a, b in zip(x, k2)]
                 k3, c3 = f(x3, uu, ops), l(x3, uu, ops)
-                x4 = tuple(a + h * b for a, b in zip(x, k3))
+                x4 = [a + h * b for a, b in zip(x, k3)]
                 k4, c4 = f(x4, uu, ops), l(x4, uu, ops)
-                x = tuple(
-                    a + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+                x = [
+                    a + sixth * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
                     for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)
-                )
-                cost += (h / 6.0) * (c1 + 2.0 * c2 + 2.0 * c3 + c4)
+                ]
+                cost += sixth * (c1 + 2.0 * c2 + 2.0 * c3 + c4)
         return np.array(x, dtype=np.float64), cost, self._eval(x, ops)
 
     def _terminal_single(self, q: np.ndarray) -> float:
-        return float(self._g(tuple(float(v) for v in q), _MathOps))
+        return float(self._g(q.tolist(), _MathOps))
 
     def _eval_single(self, q: np.ndarray) -> float:
-        return float(self._eval(tuple(float(v) for v in q), _MathOps))
+        return float(self._eval(q.tolist(), _MathOps))
 
 
 def _clip_slope(u: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
