@@ -534,6 +534,11 @@ class DiscretePMP(BaseAlgorithm):
         """Black-box queries per iteration: ``batch_size · N · gradient_steps``."""
         return self.batch_size * (len(self._grid) - 1) * self.gradient_steps
 
+    @property
+    def eval_states(self) -> th.Tensor:
+        """The fixed ``"test"``-split batch ``[n_eval_states, n]`` behind ``eval/cost``."""
+        return self._eval_states.clone()
+
     def plan(self, q0: th.Tensor | np.ndarray) -> th.Tensor:
         """The planned controls ``F_θ(q0)``: ``q0 [B, n]`` → ``[B, N, m]`` float64 (no graph)."""
         q0 = th.as_tensor(np.asarray(q0, dtype=np.float64) if not th.is_tensor(q0) else q0)

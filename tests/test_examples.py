@@ -1,0 +1,26 @@
+"""The example scripts run (shortened where they accept arguments) and write their outputs."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def _load_example(name: str):
+    spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_lqr_uneven_example(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    result = _load_example("lqr_uneven").main(["--iterations", "15", "--out", str(tmp_path)])
+    assert (tmp_path / "car_behaviour.png").stat().st_size > 0
+    assert (tmp_path / "loss_curve.png").stat().st_size > 0
+    assert "J*(Riccati)" in capsys.readouterr().out
+    assert 0.0 <= result["gap"] < 0.5
