@@ -125,8 +125,12 @@ def test_rows_metrics_gap_and_failure(tmp_path, standins):
     res = run_benchmark(cfg, write=False)
     rows = {r.name: r for r in res.envs[0].rows}
     # each Hamiltonian model gives one row per control mode ("default" = its own)
-    assert "NeuralPMP [costate_feedback]" in rows and "NeuralPMP [open_loop]" in rows
+    assert "NeuralPMP [costate_feedback (default)]" in rows and "NeuralPMP [open_loop]" in rows
     assert "NeuralPMP-phase1 [open_loop]" in rows and "Random Hamiltonian [open_loop]" in rows
+    names = list(rows)
+    assert names.index("NeuralPMP [costate_feedback (default)]") < names.index(
+        "NeuralPMP [open_loop]"
+    )
     broken = rows["Stand-in broken"]
     assert broken.status == "failed" and "not available yet" in broken.error
     assert "ImportError" in broken.traceback
@@ -147,7 +151,7 @@ def test_rows_metrics_gap_and_failure(tmp_path, standins):
     )[0][:, -1]
     expected = float(problem.eval_cost(flow_qT).mean())
     assert full.learned_flow["eval_cost"].mean[-1] == pytest.approx(expected)
-    assert rows["NeuralPMP [costate_feedback]"].learned_flow == full.learned_flow
+    assert rows["NeuralPMP [costate_feedback (default)]"].learned_flow == full.learned_flow
     # phase 1 and the full model come from one training; env queries = phase-1 queries
     assert rows["NeuralPMP-phase1 [open_loop]"].env_queries == 100
     assert full.env_queries == 100 and full.extra["completed_phases"] == ["forward", "backward"]
@@ -235,3 +239,50 @@ def test_env_spec_and_model_parsing():
     assert len(parse_models("all")) == len(harness.MODELS)
     with pytest.raises(ValueError, match="valid"):
         parse_models("dqn")
+
+
+def test_quick_real_baseline_rows(tmp_path):
+    """The real zero/random/oracle rows through the CLI: all ok, oracle below zero control."""
+    out = tmp_path / "out"
+    argv = [
+        "--env",
+        "Pendulum-cont",
+        "--models",
+        "baselines",
+        "--quick",
+        "--n-test",
+        "50",
+        "--out",
+        str(out),
+        "--quiet",
+        "--no-tensorboard",
+    ]
+    assert main(argv) == 0
+    res = load_results(out)
+    rows = {r.key: r for r in res.envs[0].rows}
+    assert all(r.ok for r in rows.values()), [r.error for r in rows.values()]
+    assert rows["oracle"].mean_total_cost < rows["zero"].mean_total_cost
+    assert rows["zero"].optimality_gap > 0 and rows["random"].env_queries == 0
+    assert len(rows["zero"].true_dynamics["eval_cost"].mean) == 21
+    assert (out / "Pendulum-cont.png").exists() and (out / "results.md").exists()
+
+
+@pytest.mark.slow
+def test_full_quick_run_every_row(tmp_path):
+    """`--quick` with every row on the paper's three envs: nothing fails, all outputs exist."""
+    out = tmp_path / "quick"
+    assert main(["--quick", "--out", str(out), "--quiet", "--jobs", "2"]) == 0
+    res = load_results(out)
+    assert [e.spec.env_id for e in res.envs] == [
+        "MountainCar-cont",
+        "CartPole-cont",
+        "Pendulum-cont",
+    ]
+    for env in res.envs:
+        failed = [(r.name, r.error) for r in env.rows if not r.ok]
+        assert not failed, failed
+        assert {r.key for r in env.rows} == set(harness.MODELS)
+        assert (out / f"{env.spec.slug}.png").exists()
+        flows = [r for r in env.rows if harness.MODELS[r.key].hamiltonian]
+        assert flows and all(r.learned_flow is not None for r in flows)
+    assert list((out / "tensorboard").rglob("events.out.tfevents*"))

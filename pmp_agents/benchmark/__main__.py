@@ -107,6 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--strict", action="store_true", help="stop at the first failing row.")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1).")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="worker processes running rows in parallel (default 1; 2 on 2 cores).",
+    )
     p.add_argument("--no-tensorboard", action="store_true", help="skip TensorBoard runs.")
     p.add_argument("--no-save-models", action="store_true", help="do not save trained models.")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr.")
@@ -142,6 +148,7 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         docs=args.docs,
         strict=args.strict,
         threads=args.threads,
+        jobs=args.jobs,
         tensorboard=not args.no_tensorboard,
         save_models=not args.no_save_models,
         verbose=not args.quiet,

@@ -190,7 +190,8 @@ class BenchmarkConfig:
     :param out: output folder.
     :param docs: also write a docs page there (with PNGs under ``<its folder>/benchmarks/``).
     :param strict: re-raise a failing row instead of recording it.
-    :param threads: ``torch.set_num_threads``.
+    :param threads: ``torch.set_num_threads`` (per process).
+    :param jobs: worker processes; > 1 runs the (env, family, seed) units in parallel.
     :param tensorboard: write TensorBoard runs under ``out/tensorboard``.
     :param save_models: save trained learners under ``out/models``.
     :param verbose: print progress to stderr.
@@ -214,6 +215,7 @@ class BenchmarkConfig:
     docs: str | None = None
     strict: bool = False
     threads: int = 1
+    jobs: int = 1
     tensorboard: bool = True
     save_models: bool = True
     verbose: bool = True
@@ -1087,8 +1089,12 @@ def _summaries(o: RowOutcome, cfg: BenchmarkConfig) -> tuple[dict | None, dict |
     return true, flow
 
 
-def _row_name(spec: ModelSpec, mode: str | None, seed: int | None, multi_seed: bool) -> str:
-    name = spec.label if mode is None else f"{spec.label} [{mode}]"
+def _row_name(
+    spec: ModelSpec, mode: str | None, seed: int | None, multi_seed: bool, default: bool
+) -> str:
+    name = spec.label
+    if mode is not None:
+        name += f" [{mode}{' (default)' if default else ''}]"
     if multi_seed and seed is not None and spec.seeded:
         name += f" (seed {seed})"
     return name
@@ -1101,7 +1107,8 @@ def _to_row(
     problem: ControlProblem,
 ) -> RowResult:
     spec = MODELS[o.key]
-    name = _row_name(spec, o.control_mode, seed, len(cfg.seeds) > 1)
+    default = o.control_mode is not None and o.control_mode == o.extra.get("default_control_mode")
+    name = _row_name(spec, o.control_mode, seed, len(cfg.seeds) > 1, default)
     if o.error is not None:
         return RowResult(
             o.key,
@@ -1149,7 +1156,6 @@ def _fill_gaps(rows: list[RowResult]) -> None:
 
 
 def _run_family(family: str, keys: list[str], ctx: RunContext) -> list[RowOutcome]:
-    ctx.log(f"{family}: {', '.join(keys)}")
     try:
         outcomes = FAMILIES[family](ctx, keys)
     except Exception as err:
@@ -1164,34 +1170,70 @@ def _run_family(family: str, keys: list[str], ctx: RunContext) -> list[RowOutcom
     return outcomes
 
 
-def run_env(spec: EnvSpec, cfg: BenchmarkConfig, out: Path) -> EnvResult:
-    """All selected rows on one env (every seed), with statistics and optimality gaps."""
-    t_env = time.perf_counter()
-    problem = spec.problem()
+def _test_states(problem: ControlProblem, cfg: BenchmarkConfig) -> torch.Tensor:
     q0 = problem.sample_initial_states(cfg.n_test, "test", np.random.default_rng(cfg.test_seed))
-    q0 = torch.as_tensor(q0, dtype=torch.float64)
-    keys = cfg.model_keys()
+    return torch.as_tensor(q0, dtype=torch.float64)
+
+
+@dataclass(frozen=True)
+class _Unit:
+    """One family on one env with one seed: the unit of work (and of parallelism)."""
+
+    env_index: int
+    family: str
+    keys: tuple[str, ...]
+    seed: int
+
+
+def _units(specs: list[EnvSpec], cfg: BenchmarkConfig) -> list[_Unit]:
     families: dict[str, list[str]] = {}
-    for k in keys:
+    for k in cfg.model_keys():
         families.setdefault(MODELS[k].family, []).append(k)
+    units = []
+    for i, _ in enumerate(specs):
+        for family, keys in families.items():
+            seeded = any(MODELS[k].seeded for k in keys)
+            for seed in cfg.seeds if seeded else cfg.seeds[:1]:
+                units.append(_Unit(i, family, tuple(keys), int(seed)))
+    return units
+
+
+def _run_unit(
+    unit: _Unit,
+    spec: EnvSpec,
+    cfg: BenchmarkConfig,
+    out: Path,
+    problem: ControlProblem | None = None,
+    q0: torch.Tensor | None = None,
+) -> tuple[list[RowOutcome], float]:
+    t0 = time.perf_counter()
+    problem = spec.problem() if problem is None else problem
+    q0 = _test_states(problem, cfg) if q0 is None else q0
+    ctx = RunContext(spec, problem, q0, unit.seed, cfg, out)
+    outcomes = _run_family(unit.family, list(unit.keys), ctx)
+    return outcomes, time.perf_counter() - t0
+
+
+def _worker(unit: _Unit, spec: EnvSpec, cfg: BenchmarkConfig, out: Path):
+    """Entry point of a ``--jobs`` worker process (one torch thread per process)."""
+    torch.set_num_threads(max(1, int(cfg.threads)))
+    return _run_unit(unit, spec, cfg, out)
+
+
+def _assemble(
+    spec: EnvSpec,
+    problem: ControlProblem,
+    done: list[tuple[_Unit, list[RowOutcome]]],
+    cfg: BenchmarkConfig,
+    wall_time: float,
+) -> EnvResult:
     rows: list[RowResult] = []
-    for family, fam_keys in families.items():
-        seeded = any(MODELS[k].seeded for k in fam_keys)
-        for seed in cfg.seeds if seeded else cfg.seeds[:1]:
-            ctx = RunContext(spec, problem, q0, int(seed), cfg, out)
-            outcomes = _run_family(family, fam_keys, ctx)
-            for o in outcomes:
-                row = _to_row(o, int(seed) if MODELS[o.key].seeded else None, cfg, problem)
-                rows.append(row)
-                if row.ok:
-                    ctx.log(
-                        f"{row.name}: J = {row.mean_total_cost:.6g}, "
-                        f"eval(q_T) = {row.true_dynamics['eval_cost'].mean[-1]:.6g}"
-                        f" ({row.wall_time_s:.1f} s)"
-                    )
-                else:
-                    ctx.log(f"{row.name}: FAILED: {row.error}")
+    for unit, outcomes in done:
+        for o in outcomes:
+            seed = unit.seed if MODELS[o.key].seeded else None
+            rows.append(_to_row(o, seed, cfg, problem))
     order = {k: i for i, k in enumerate(MODELS)}
+    # stable: the control modes of one model keep the runner's order (the default first)
     rows.sort(key=lambda r: (order[r.key], -1 if r.seed is None else r.seed))
     _fill_gaps(rows)
     return EnvResult(
@@ -1199,9 +1241,76 @@ def run_env(spec: EnvSpec, cfg: BenchmarkConfig, out: Path) -> EnvResult:
         problem={"spec_id": problem.spec_id, **_jsonable(problem.config())},
         time_grid=[float(t) for t in problem.time_grid],
         rows=rows,
-        wall_time_s=time.perf_counter() - t_env,
+        wall_time_s=wall_time,
         paper_setting=spec.is_paper_setting(),
     )
+
+
+def _log_rows(
+    spec: EnvSpec,
+    unit: _Unit,
+    outcomes: list[RowOutcome],
+    cfg: BenchmarkConfig,
+) -> None:
+    if not cfg.verbose:
+        return
+    for o in outcomes:
+        tag = f"[{spec.key} seed={unit.seed}] {o.key}" + (
+            f" [{o.control_mode}]" if o.control_mode else ""
+        )
+        if o.error is not None:
+            print(f"{tag}: FAILED: {o.error}", file=sys.stderr, flush=True)
+        else:
+            print(
+                f"{tag}: J = {float(np.mean(o.total_cost)):.6g}, eval(q_T) = "
+                f"{float(np.mean(o.eval_costs[:, -1])):.6g} (train {o.train_time_s:.1f} s, "
+                f"eval {o.eval_time_s:.1f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
+
+
+# the heaviest families first, so that --jobs balances the load
+_COST_ORDER = ("neuralpmp_paper", "neuralpmp", "sac_time", "sac", "ppo_time", "ppo", "oracle")
+
+
+def run_env(spec: EnvSpec, cfg: BenchmarkConfig, out: Path) -> EnvResult:
+    """All selected rows on one env (every seed), with statistics and optimality gaps."""
+    t_env = time.perf_counter()
+    problem = spec.problem()
+    q0 = _test_states(problem, cfg)
+    done = []
+    for unit in _units([spec], cfg):
+        outcomes, _ = _run_unit(unit, spec, cfg, out, problem, q0)
+        _log_rows(spec, unit, outcomes, cfg)
+        done.append((unit, outcomes))
+    return _assemble(spec, problem, done, cfg, time.perf_counter() - t_env)
+
+
+def _run_parallel(specs: list[EnvSpec], cfg: BenchmarkConfig, out: Path) -> list[EnvResult]:
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    units = _units(specs, cfg)
+    rank = {f: i for i, f in enumerate(_COST_ORDER)}
+    units.sort(key=lambda u: rank.get(u.family, len(rank)))
+    problems = [spec.problem() for spec in specs]
+    done: dict[int, list] = {i: [] for i in range(len(specs))}
+    busy = {i: 0.0 for i in range(len(specs))}
+    with cf.ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=mp.get_context("spawn")) as ex:
+        futures = {ex.submit(_worker, u, specs[u.env_index], cfg, out): u for u in units}
+        for fut in cf.as_completed(futures):
+            unit = futures[fut]
+            try:
+                outcomes, seconds = fut.result()
+            except Exception as err:  # a worker that died (not a row error)
+                if cfg.strict:
+                    raise
+                outcomes, seconds = [_failed(k, err) for k in unit.keys], 0.0
+            _log_rows(specs[unit.env_index], unit, outcomes, cfg)
+            done[unit.env_index].append((unit, outcomes))
+            busy[unit.env_index] += seconds
+    return [_assemble(spec, problems[i], done[i], cfg, busy[i]) for i, spec in enumerate(specs)]
 
 
 def run_benchmark(
@@ -1211,6 +1320,10 @@ def run_benchmark(
 ) -> BenchmarkResults:
     """Run the benchmark of ``config`` and (if ``write``) write all outputs to ``config.out``.
 
+    With ``config.jobs > 1`` the (env, family, seed) units run in that many worker processes
+    (spawned; each with ``config.threads`` torch threads); the env wall times are then the
+    sums of their units' times.
+
     :return: the results (also in ``config.out/results.json``).
     """
     from datetime import datetime, timezone
@@ -1218,12 +1331,17 @@ def run_benchmark(
     cfg = config or BenchmarkConfig()
     if not cfg.seeds:
         raise ValueError("seeds must hold at least one seed; received [].")
+    if cfg.jobs < 1:
+        raise ValueError(f"jobs must be >= 1; received {cfg.jobs}.")
     torch.set_num_threads(max(1, int(cfg.threads)))
     out = Path(cfg.out)
     specs = cfg.env_specs()
     cfg.model_keys()  # validate before any work
     t0 = time.perf_counter()
-    envs = [run_env(spec, cfg, out) for spec in specs]
+    if cfg.jobs == 1:
+        envs = [run_env(spec, cfg, out) for spec in specs]
+    else:
+        envs = _run_parallel(specs, cfg, out)
     results = BenchmarkResults(
         config=cfg,
         protocol=_protocol(cfg),

@@ -148,34 +148,45 @@ def true_dynamics_table(env: EnvResult, timings: bool = True) -> str:
 
 
 def learned_flow_table(env: EnvResult) -> str | None:
-    """Hamiltonian rows: learned-flow eval(q_T) beside the paper's and the true-dynamics one."""
+    """Hamiltonian models (one line each): learned-flow eval(q_T) beside the paper's, and the
+    true-dynamics eval(q_T) and J of each control mode of the same model."""
     paper = PAPER_TABLE1.get(env.spec.env_id) if env.paper_setting else None
     header = [
-        "row",
+        "model",
         "learned flow: eval(q_T) ± √adj.var",
         "learned flow: 95% CI",
         "paper Table 1 (learned flow)",
-        "true dynamics: eval(q_T) ± √adj.var",
-        "true J",
+        "true dynamics: eval(q_T) / J, per control mode",
     ]
-    body = []
+    groups: dict[tuple, list[RowResult]] = {}
     for r in env.rows:
-        if not r.ok or r.learned_flow is None:
-            continue
-        lf = r.learned_flow["eval_cost"]
-        stage = MODELS[r.key].stage if r.key in MODELS else None
+        if r.ok and r.learned_flow is not None:
+            groups.setdefault((r.key, r.seed), []).append(r)
+    body = []
+    for (key, seed), rows in groups.items():
+        lf = rows[0].learned_flow["eval_cost"]
+        stage = MODELS[key].stage if key in MODELS else None
         ref = paper.get(stage) if paper and stage else None
+        name = rows[0].label + (f" (seed {seed})" if len(env_seeds(env)) > 1 else "")
+        modes = "; ".join(
+            f"{r.control_mode}: {_f(r.true_dynamics['eval_cost'].mean[-1])} / "
+            f"{_f(r.true_dynamics['total_cost'].mean[0])}"
+            for r in rows
+        )
         body.append(
             [
-                r.name,
+                name,
                 _pm(lf),
                 f"[{_f(lf.ci_low[-1])}, {_f(lf.ci_high[-1])}]",
                 _f(ref) if ref is not None else "—",
-                _pm(r.true_dynamics["eval_cost"]),
-                _f(r.true_dynamics["total_cost"].mean[0]),
+                modes,
             ]
         )
     return _table(header, body) if body else None
+
+
+def env_seeds(env: EnvResult) -> set[int]:
+    return {r.seed for r in env.rows if r.seed is not None}
 
 
 def table1_side_by_side(results: BenchmarkResults) -> str | None:
@@ -183,6 +194,8 @@ def table1_side_by_side(results: BenchmarkResults) -> str | None:
     body = []
     for env in results.envs:
         if not env.paper_setting or env.spec.env_id not in PAPER_TABLE1:
+            continue
+        if not any(MODELS.get(r.key) and MODELS[r.key].hamiltonian for r in env.rows):
             continue
         for stage, ref in PAPER_TABLE1[env.spec.env_id].items():
             cells = [env.spec.env_id, _STAGE_NAMES[stage], _f(ref)]
