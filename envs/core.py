@@ -92,7 +92,11 @@ class ControlProblem:
             if self.integrator != "rk4" or abs(self.dt - self.default_dt) < 1e-12:
                 substeps = self.default_substeps
             else:
-                substeps = _measured_substeps(type(self), self.config_for_substeps())
+                key = self.config_for_substeps()
+                try:
+                    substeps = _measured_substeps(type(self), key)
+                except TypeError:  # unhashable kwargs: measure without the cache
+                    substeps = _measured_substeps.__wrapped__(type(self), key)
         if int(substeps) != substeps or substeps < 1:
             raise ValueError(f"substeps must be a positive integer; received {substeps!r}.")
         self.substeps = int(substeps)
@@ -123,8 +127,22 @@ class ControlProblem:
         return np.diff(self.time_grid)
 
     def config_for_substeps(self) -> tuple[tuple[str, Any], ...]:
-        """Hashable constructor kwargs except ``substeps`` (key of the substeps cache)."""
-        return (("horizon", self.horizon), ("dt", self.dt))
+        """Constructor kwargs except ``substeps``, as sorted ``(name, value)`` pairs: the
+        problem whose substeps :func:`~pmp_agents.envs.measure_substeps` measures when ``dt``
+        is not the default. Uses :meth:`config` (a subclass with extra parameters should set
+        them before calling ``super().__init__`` and add them to ``config``), or horizon and
+        dt when ``config`` cannot run yet."""
+        had = "substeps" in self.__dict__
+        if not had:
+            self.substeps = 1  # placeholder: config() may read it
+        try:
+            cfg = {k: v for k, v in self.config().items() if k != "substeps"}
+        except AttributeError:
+            cfg = {"horizon": self.horizon, "dt": self.dt}
+        finally:
+            if not had:
+                del self.substeps
+        return tuple(sorted(cfg.items()))
 
     def config(self) -> dict[str, Any]:
         """Constructor kwargs that rebuild this problem (used by save/load)."""
@@ -142,15 +160,20 @@ class ControlProblem:
 
     # ------------------------------------------------------------------ control box
     def control_bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Control box as tensors ``[m]`` with ``like``'s dtype and device."""
-        low = torch.as_tensor(self._low_np, dtype=like.dtype, device=like.device)
-        high = torch.as_tensor(self._high_np, dtype=like.dtype, device=like.device)
-        return low, high
+        """Control box as tensors ``[m]`` with ``like``'s dtype and device (cached)."""
+        key = (like.dtype, like.device)
+        cache = self.__dict__.setdefault("_bounds_cache", {})
+        if key not in cache:
+            low = torch.as_tensor(self._low_np, dtype=like.dtype, device=like.device)
+            high = torch.as_tensor(self._high_np, dtype=like.dtype, device=like.device)
+            cache[key] = (low, high)
+        return cache[key]
 
     def clip_control(self, u: torch.Tensor) -> torch.Tensor:
-        """Project ``u [B, m]`` onto the control box."""
+        """Project ``u [B, m]`` onto the control box (derivative 1 on the closed box, 0 off
+        it, as ``torch.clamp`` defines it)."""
         low, high = self.control_bounds(u)
-        return torch.maximum(torch.minimum(u, high), low)
+        return torch.clamp(u, low, high)
 
     # ------------------------------------------------------------------ to implement
     def dynamics(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -226,8 +249,7 @@ class ControlProblem:
         safe_r = torch.where(r > 0, r, torch.ones_like(r))
         interior = -0.5 * b / safe_r
         bang = torch.where(b > 0, low, torch.where(b < 0, high, torch.zeros_like(b)))
-        u = torch.where(r > 0, interior, bang)
-        return torch.maximum(torch.minimum(u, high), low)
+        return torch.clamp(torch.where(r > 0, interior, bang), low, high)
 
     def _control_coefficient(self, q: torch.Tensor, p: torch.Tensor, u: torch.Tensor):
         """``f_u(q, u)ᵀ p`` → ``[B, m]``: an analytic :meth:`dynamics_jacobian_u` if the
