@@ -429,3 +429,25 @@ def test_bad_problem_arguments(kwargs, match):
 def test_bad_lqr_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         LQRUnevenProblem(**kwargs)
+
+
+class _StiffPendulum(PendulumProblem):
+    """A problem with its own constructor parameter (stiffer dynamics need more substeps)."""
+
+    def __init__(self, gain: float = 1.0, **kwargs):
+        self.gain = float(gain)
+        super().__init__(**kwargs)
+
+    def config(self):
+        return {**super().config(), "gain": self.gain}
+
+    def _f(self, q, u, ops):
+        th, thdot = q
+        return thdot, self.gain * 3.0 * 9.8 / 2.0 * ops.sin(th) + 3.0 * ops.clip(u[0], -2.0, 2.0)
+
+
+def test_substeps_are_measured_for_the_problems_own_parameters():
+    stiff = _StiffPendulum(gain=100.0, dt=0.1)
+    soft = _StiffPendulum(gain=1.0, dt=0.1)
+    assert stiff.substeps == measure_substeps(_StiffPendulum(gain=100.0, dt=0.1, substeps=1))
+    assert stiff.substeps > soft.substeps == PendulumProblem(dt=0.1).substeps
