@@ -24,3 +24,13 @@ def test_lqr_uneven_example(tmp_path, capsys):
     assert (tmp_path / "loss_curve.png").stat().st_size > 0
     assert "J*(Riccati)" in capsys.readouterr().out
     assert 0.0 <= result["gap"] < 0.5
+
+
+def test_custom_problem_example():
+    example = _load_example("custom_problem")
+    result = example.main(quick=True, verbose=False)
+    # gradient descent through the rollout beats zero control; the env reproduces −J
+    assert result["optimised_J"] < result["pd_J"] < result["zero_J"]
+    assert result["episode_minus_J_error"] < 1e-10
+    pb = example.DampedOscillator(omega=3.0)
+    assert pb.config()["omega"] == 3.0 and pb.spec_id.endswith(":DampedOscillator")
