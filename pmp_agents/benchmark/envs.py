@@ -34,22 +34,32 @@ STEP_RATIO_TARGET = 0.2
 BATCH_TIME_TARGET_S = 0.5
 
 
-def step_rate(env_id: str, n_steps: int, repeats: int, seed: int = 0) -> float:
-    """Best-of-``repeats`` single-env ``step()`` rate in steps/s (resets included)."""
-    env = gym.make(env_id)
+def step_rates(env_ids: Sequence[str], n_steps: int, repeats: int, seed: int = 0):
+    """Best-of-``repeats`` single-env ``step()`` rates in steps/s (resets included).
+
+    The ids are timed round-robin within each repeat, so a load change on a shared machine
+    hits all of them alike and the ratios stay meaningful.
+    """
     rng = np.random.default_rng(seed)
-    low, high = env.action_space.low, env.action_space.high
-    actions = rng.uniform(low, high, size=(1024, *env.action_space.shape)).astype(np.float32)
-    best = 0.0
+    envs, actions = {}, {}
+    for env_id in env_ids:
+        env = gym.make(env_id)
+        low, high = env.action_space.low, env.action_space.high
+        envs[env_id] = env
+        actions[env_id] = rng.uniform(low, high, size=(1024, *low.shape)).astype(np.float32)
+    best = dict.fromkeys(env_ids, 0.0)
     for _ in range(repeats):
-        env.reset(seed=seed)
-        start = time.perf_counter()
-        for i in range(n_steps):
-            _, _, terminated, truncated, _ = env.step(actions[i & 1023])
-            if terminated or truncated:
-                env.reset()
-        best = max(best, n_steps / (time.perf_counter() - start))
-    env.close()
+        for env_id, env in envs.items():
+            acts = actions[env_id]
+            env.reset(seed=seed)
+            start = time.perf_counter()
+            for i in range(n_steps):
+                _, _, terminated, truncated, _ = env.step(acts[i & 1023])
+                if terminated or truncated:
+                    env.reset()
+            best[env_id] = max(best[env_id], n_steps / (time.perf_counter() - start))
+    for env in envs.values():
+        env.close()
     return best
 
 
@@ -96,7 +106,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     n_steps = args.steps or (3_000 if args.quick else 30_000)
     repeats = args.repeats or (2 if args.quick else 5)
 
-    ref_rate = step_rate(REFERENCE_ID, n_steps, repeats)
+    rates = step_rates([REFERENCE_ID, *ENV_IDS], n_steps, repeats)
+    ref_rate = rates[REFERENCE_ID]
     results: dict = {
         "protocol": {
             "steps_per_repeat": n_steps,
@@ -111,11 +122,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "reference": {"id": REFERENCE_ID, "steps_per_s": ref_rate},
         "envs": {},
     }
-    print(f"single-env step() via gymnasium.make, best of {repeats} x {n_steps} steps")
+    print(
+        f"single-env step() via gymnasium.make, best of {repeats} x {n_steps} steps (round-robin)"
+    )
     print(f"{'id':<18}{'steps/s':>10}{'ratio':>8}   (target ratio >= {STEP_RATIO_TARGET:g})")
     print(f"{REFERENCE_ID:<18}{ref_rate:>10.0f}{1.0:>8.2f}")
     for env_id in ENV_IDS:
-        rate = step_rate(env_id, n_steps, repeats)
+        rate = rates[env_id]
         ratio = rate / ref_rate
         ok = "ok" if ratio >= STEP_RATIO_TARGET else "SLOW"
         print(f"{env_id:<18}{rate:>10.0f}{ratio:>8.2f}   {ok}")
