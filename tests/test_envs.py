@@ -154,12 +154,16 @@ def test_render_rgb_array(env_id):
     env.close()
 
 
-def test_render_human_and_no_mode():
-    env = quiet_make("LQR-uneven", render_mode="human")
+@pytest.mark.parametrize("env_id", IDS)
+def test_render_human(env_id):
+    env = quiet_make(env_id, render_mode="human")  # headless: SDL_VIDEODRIVER=dummy
     env.reset(seed=0)
     assert env.render() is None
     env.step(np.zeros(1, np.float32))
     env.close()
+
+
+def test_render_without_mode():
     plain = quiet_make("LQR-uneven")
     plain.reset(seed=0)
     with warnings.catch_warnings(record=True):
@@ -253,3 +257,13 @@ def test_bad_sampler_output_is_reported():
 
     with pytest.raises(ValueError, match=r"must return finite values of shape \[1, 2\]"):
         ControlEnv(BadSampler()).reset(seed=0)
+
+
+def test_env_benchmark_script_runs(capsys):
+    from pmp_agents.benchmark.envs import main
+
+    out = main(["--quick", "--steps", "200", "--repeats", "1", "--batch", "64"])
+    assert set(out["envs"]) == set(IDS) and out["reference"]["steps_per_s"] > 0
+    for res in out["envs"].values():
+        assert res["steps_per_s"] > 0 and res["batched"]["forward_s"] > 0
+    assert "Pendulum-v1" in capsys.readouterr().out
