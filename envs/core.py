@@ -388,7 +388,10 @@ class ControlEnv(gym.Env):
     ## Description
     The control ``u`` chosen at ``t_k`` is held constant over ``[t_k, t_{k+1})``; the state
     and the running-cost integral are integrated together with RK4 (``substeps`` per
-    interval, float64). The differentiable problem is ``env.unwrapped.problem``.
+    interval, float64; one explicit Euler step for discrete-time problems such as
+    ``LQR-uneven``). The differentiable problem is ``env.unwrapped.problem``; the env's
+    float fast path evaluates the same formulas as its batched torch interface, and
+    :func:`pmp_agents.envs.rollout` reproduces every episode to round-off.
 
     ## Action Space
     ``Box(control_low, control_high, (m,), float32)``; actions outside the box are clipped
@@ -530,7 +533,10 @@ class ControlEnv(gym.Env):
                 "reset(options={'split': 'test'}) or leave it out for the train split."
             )
         if options.get("state") is not None:
-            q0 = np.asarray(options["state"])
+            state = options["state"]
+            if isinstance(state, torch.Tensor):
+                state = state.detach().cpu().numpy()
+            q0 = np.asarray(state)
             if q0.dtype.kind not in "fiu":
                 raise TypeError(
                     f"options['state'] must be real numbers of shape ({n},); received dtype "

@@ -121,6 +121,8 @@ def test_reset_options_state_and_split(env_id):
     q0 = np.linspace(0.01, 0.02, pb.state_dim)
     obs, info = env.reset(options={"state": q0})
     np.testing.assert_array_equal(env.state, q0)
+    env.reset(options={"state": torch.as_tensor(q0).requires_grad_(True)})  # tensors work too
+    np.testing.assert_array_equal(env.state, q0)
     assert env.step_index == 0 and info["t"] == 0.0
     test = np.array([env.reset(seed=i, options={"split": "test"})[0] for i in range(200)])
     ref = pb.sample_initial_states(20000, "test", np.random.default_rng(0)).numpy()
