@@ -280,3 +280,36 @@ def test_callbacks_logging_and_progress_bar(tmp_path):
     header = (tmp_path / "csv" / "progress.csv").read_text().splitlines()[0].split(",")
     for key in ("train/loss_pmp", "train/cost", "eval/cost", "time/iteration_s"):
         assert key in header
+
+
+# ---------------------------------------------------------------------------- the study
+def test_constant_gain_minus_q_is_optimal_for_r0_but_not_for_r01():
+    from pmp_agents.benchmark.lqr_study import best_constant_gain
+
+    for r, optimal in ((0.0, True), (0.1, False)):
+        problem = LQRUnevenProblem(r=r)
+        q0 = _test_states(problem, 100)
+        j_star = problem.riccati().cost(q0.numpy()[:, 0]).mean()
+        k, j = best_constant_gain(problem, q0)
+        if optimal:  # u = -q/Δ_1 = -q reaches 0 at t = 1 and stays
+            assert k == pytest.approx(1.0, abs=1e-6)
+            assert j == pytest.approx(j_star, rel=1e-10)
+        else:  # K_0 != K_1: no time-invariant gain is optimal
+            assert j > j_star * (1 + 1e-5)
+
+
+@pytest.mark.slow
+def test_lqr_study_smoke(tmp_path):
+    from pmp_agents.benchmark import lqr_study
+
+    docs = tmp_path / "docs" / "study.md"
+    argv = ["--out", str(tmp_path / "out"), "--docs", str(docs), "--r", "0.1", "--n-test", "50"]
+    argv += ["--ppo-steps", "512", "--sac-steps", "600", "--dpmp-iterations", "3"]
+    results = lqr_study.main(argv)
+    names = [row["name"] for row in results["r"]["0.1"]["rows"]]
+    assert any(n.startswith("PPO observing (q, t/T)") for n in names)
+    assert any(n.startswith("SAC observing q") for n in names)
+    text = docs.read_text()
+    assert "## r = 0.1" in text and "Conclusion" in text
+    assert (tmp_path / "docs" / "study" / "r0.1.png").exists()
+    assert (tmp_path / "out" / "results.json").exists()
