@@ -1,0 +1,469 @@
+"""The oracle: direct trajectory optimisation of the piecewise-constant controls.
+
+For every initial state ``q0_b`` the oracle minimises the true finite-horizon cost
+
+    J_b(u) = Σ_k ∫_{t_k}^{t_{k+1}} l(q, u_k) dt + g(q(T)),   u_k ∈ [low, high],
+
+over the controls ``u [N, m]`` held constant on the env's own grid, through the
+differentiable batched :func:`pmp_agents.envs.rollout` (the env's integrator, so the
+controls replayed with ``env.step`` give the same cost to round-off). All ``B`` states (and
+all restarts) are optimised at once: they are independent problems, so the batch carries
+one L-BFGS memory, one line search and one convergence test *per problem*.
+
+Box constraint: the controls are parameterised as ``u = c + h·sin(z)`` (``c``, ``h`` the
+centre and half-width of the box), which covers the box exactly, keeps every iterate
+feasible and — unlike clipping — never has a zero gradient inside the box; a control on
+the bound is a stationary point in ``z``, as it should be at a constrained optimum.
+Convergence is reported in ``u``: the projected gradient ``u − clip(u − ∇_u J)`` (the KKT
+residual of the box-constrained problem) per state.
+
+Restarts: for the non-convex problems several initial control sequences are optimised
+(zero, constant, bang-bang pumping schedules, a rolled-out energy-pumping feedback, seeded
+random ones); the best per state is kept. :data:`ORACLE_SETTINGS` gives the per-problem
+defaults and how they were tuned.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from pmp_agents.envs import ControlProblem, Rollout, rollout
+
+__all__ = ["ORACLE_SETTINGS", "OracleResult", "solve_oracle", "initial_controls"]
+
+
+@dataclass
+class OracleResult:
+    """Output of :func:`solve_oracle`.
+
+    :ivar controls: best controls per state ``[B, N, m]`` (float64, inside the box).
+    :ivar total_cost: their cost ``J`` ``[B]`` (float64), equal to ``rollout.total_cost``.
+    :ivar rollout: the :class:`~pmp_agents.envs.Rollout` of ``controls`` (no graph).
+    :ivar report: convergence report: ``iterations``, ``wall_s``, ``restarts`` (names of the
+        initial guesses), ``restart_costs [R][B]`` final cost per restart and state,
+        ``best_restart [B]``, ``projected_grad_norm [B]`` (∞-norm of the KKT residual of the
+        kept solution), ``converged [B]`` flags, ``n_converged``, ``mean_cost`` and the
+        settings used.
+    """
+
+    controls: torch.Tensor
+    total_cost: torch.Tensor
+    rollout: Rollout
+    report: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def mean_cost(self) -> float:
+        """Mean ``J`` over the states."""
+        return float(self.total_cost.mean())
+
+
+#: Per-problem defaults, keyed by problem class name. ``inits`` are names understood by
+#: :func:`initial_controls` (one restart each). How they were tuned (1 CPU thread, 2000 test
+#: states at T=1, dt=0.05; 200 at MountainCar T=200, dt=1, substeps=2; see
+#: notes/baselines_findings.md for the numbers):
+#:
+#: - Pendulum: from u=0 L-BFGS finds the 1.606 extremal for every test state (J 1.605719,
+#:   all 2000 converged, ~3 s); restarts from u=±1.8 or random controls ended in the
+#:   wrong-way extremals (mean 7.0-14.4, random 1.68) and never improved a single state.
+#: - CartPole: near-linear, effectively convex around the upright: one restart from u=0.
+#: - MountainCar T=1: nothing is reachable (J ≈ zero control); one restart.
+#: - MountainCar T=200: non-convex (the car must pump). Gradient descent from u=0 stalls in
+#:   the valley; bang-bang pumping schedules ("back-then-forward" switching at several
+#:   times) and the rolled-out feedback u = sign(v) give starting points in the right
+#:   basin; the best per state is kept.
+#: - LQR-uneven: convex quadratic; one restart.
+ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
+    "PendulumProblem": {"inits": ["zero"], "max_iters": 200},
+    "CartPoleProblem": {"inits": ["zero"], "max_iters": 300},
+    "MountainCarProblem": {"inits": ["zero"], "max_iters": 100},
+    "MountainCarProblem@long": {
+        "inits": ["zero", "pump-feedback", "switch-0.1", "switch-0.2", "switch-0.3"],
+        "max_iters": 600,
+    },
+    "LQRUnevenProblem": {"inits": ["zero"], "max_iters": 100},
+    "default": {"inits": ["zero", "random", "random"], "max_iters": 300},
+}
+
+#: the L-BFGS settings shared by all problems
+LBFGS_HISTORY = 10
+ARMIJO_C1 = 1e-4
+MAX_BACKTRACKS = 30
+#: largest change of any z (radians) in one L-BFGS step
+MAX_STEP_Z = 1.0
+#: a state stops after this many consecutive iterations without progress
+STALL_ITERS = 5
+
+
+def _settings_for(problem: ControlProblem) -> dict[str, Any]:
+    name = type(problem).__name__
+    if name == "MountainCarProblem" and problem.horizon > 10.0:
+        name = "MountainCarProblem@long"
+    return dict(ORACLE_SETTINGS.get(name, ORACLE_SETTINGS["default"]))
+
+
+def _box(problem: ControlProblem) -> tuple[torch.Tensor, torch.Tensor]:
+    low = torch.as_tensor(problem._low_np, dtype=torch.float64)
+    high = torch.as_tensor(problem._high_np, dtype=torch.float64)
+    if not (torch.all(torch.isfinite(low)) and torch.all(torch.isfinite(high))):
+        raise ValueError(
+            f"the oracle needs a bounded control box; {type(problem).__name__} has "
+            f"low={low.tolist()}, high={high.tolist()}."
+        )
+    return low, high
+
+
+def initial_controls(
+    problem: ControlProblem, q0: torch.Tensor, name: str, rng: np.random.Generator
+) -> torch.Tensor:
+    """One initial guess ``[B, N, m]`` (float64, strictly inside the box) named ``name``.
+
+    ``"zero"``: the box centre; ``"const+"``/``"const-"``: 0.9 of the way to the upper/lower
+    bound; ``"random"``: uniform in the inner 90% of the box (from ``rng``);
+    ``"switch-<f>"``: bang-bang 0.9·low for the first fraction ``f`` of the steps, then
+    0.9·high (a back-then-forward pumping schedule); ``"pump-feedback"``: the controls of the
+    feedback ``u = 0.9·sign(v)`` (``v = q[:, -1]``, ``+`` at rest) rolled out from ``q0``.
+    """
+    low, high = _box(problem)
+    centre, half = 0.5 * (low + high), 0.5 * (high - low)
+    b, n_steps, m = q0.shape[0], problem.num_steps, problem.control_dim
+    shape = (b, n_steps, m)
+    if name == "zero":
+        return centre.expand(shape).clone()
+    if name in ("const+", "const-"):
+        sign = 1.0 if name == "const+" else -1.0
+        return (centre + sign * 0.9 * half).expand(shape).clone()
+    if name == "random":
+        x = torch.as_tensor(rng.uniform(-0.9, 0.9, size=shape), dtype=torch.float64)
+        return centre + half * x
+    if name.startswith("switch-"):
+        frac = float(name.split("-", 1)[1])
+        k_switch = int(round(frac * n_steps))
+        u = (centre + 0.9 * half).expand(shape).clone()
+        u[:, :k_switch] = centre - 0.9 * half
+        return u
+    if name == "pump-feedback":
+
+        def feedback(q: torch.Tensor, k: int, t: float) -> torch.Tensor:
+            s = torch.where(q[:, -1:] >= 0, 1.0, -1.0).to(q.dtype)
+            return (centre + 0.9 * half * s).expand(q.shape[0], m)
+
+        with torch.no_grad():
+            return rollout(problem, q0, policy=feedback, compute_eval=False).controls.clone()
+    if name == "energy-capture":
+        return _mountaincar_energy_capture(problem, q0)
+    raise ValueError(
+        f"unknown initial guess {name!r}; valid: 'zero', 'const+', 'const-', 'random', "
+        "'switch-<fraction>', 'pump-feedback', 'energy-capture' (MountainCar only)."
+    )
+
+
+def _mountaincar_energy_capture(problem: ControlProblem, q0: torch.Tensor) -> torch.Tensor:
+    """Controls of a hand-made MountainCar feedback, rolled out from ``q0``: bang-bang energy
+    regulation towards the energy of the target ``x = 0.45, v = 0`` (pump while below it,
+    brake while above), and an LQR of the linearisation at the target once near it (within
+    0.2 in ``x`` and 0.06 in ``v``). Alone it scores J ≈ 175 on the T=200 test states (zero
+    control 3862); it puts L-BFGS in the basin of the pumping solutions."""
+    from pmp_agents.envs import MountainCarProblem
+
+    if not isinstance(problem, MountainCarProblem):
+        raise ValueError(
+            f"the 'energy-capture' initial guess is for MountainCarProblem; received "
+            f"{type(problem).__name__}."
+        )
+    x_goal, power, gravity = 0.45, 0.0015, 0.0025
+    u_eq = gravity / power * math.cos(3 * x_goal)  # holds the car at the goal
+    e_goal = gravity / 3 * math.sin(3 * x_goal)  # energy v²/2 + (g/3) sin 3x at the goal
+    # LQR gain of (δx, δv)' = [[0, 1], [3 g sin 3x*, 0]] (δx, δv) + [0, power] δu for the
+    # weights Q = 2 I, R = 0.2 (twice the running cost): solved once, values below.
+    k_x, k_v = 10.69247109, 119.44299106
+
+    def feedback(q: torch.Tensor, k: int, t: float) -> torch.Tensor:
+        x, v = q[:, 0], q[:, 1]
+        energy = 0.5 * v**2 + gravity / 3 * torch.sin(3 * x)
+        pump = torch.where(v >= 0, 1.0, -1.0) * torch.where(energy < 0.95 * e_goal, 1.0, -1.0)
+        lqr = u_eq - k_x * (x - x_goal) - k_v * v
+        near = ((x - x_goal).abs() < 0.2) & (v.abs() < 0.06)
+        return torch.where(near, lqr, pump).clamp(-0.95, 0.95).to(q.dtype)[:, None]
+
+    with torch.no_grad():
+        return rollout(problem, q0, policy=feedback, compute_eval=False).controls.clone()
+
+
+class _Objective:
+    """``J(z)`` per sample for ``u = c + h·sin(z)``; ``z: [B, N·m]``."""
+
+    def __init__(self, problem: ControlProblem, q0: torch.Tensor) -> None:
+        self.problem, self.q0 = problem, q0
+        low, high = _box(problem)
+        self.centre, self.half = 0.5 * (low + high), 0.5 * (high - low)
+        self.shape = (q0.shape[0], problem.num_steps, problem.control_dim)
+        self.evals = 0
+
+    def controls(self, z: torch.Tensor) -> torch.Tensor:
+        u = self.centre + self.half * torch.sin(z.reshape(self.shape))
+        return torch.minimum(torch.maximum(u, self.centre - self.half), self.centre + self.half)
+
+    def value(self, z: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+        q0 = self.q0 if idx is None else self.q0[idx]
+        u = self.centre + self.half * torch.sin(z.reshape(q0.shape[0], *self.shape[1:]))
+        self.evals += 1
+        with torch.no_grad():
+            return rollout(self.problem, q0, controls=u, compute_eval=False).total_cost
+
+    def value_and_grad(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(J [B], ∇_z J [B, D], ∇_u J [B, N, m])``."""
+        zz = z.reshape(self.shape)
+        u = (self.centre + self.half * torch.sin(zz)).detach().requires_grad_(True)
+        self.evals += 1
+        with torch.enable_grad():
+            cost = rollout(self.problem, self.q0, controls=u, compute_eval=False).total_cost
+            (grad_u,) = torch.autograd.grad(cost.sum(), u)
+        grad_z = grad_u * self.half * torch.cos(zz)
+        return cost.detach(), grad_z.reshape(z.shape), grad_u
+
+    def kkt_residual(self, z: torch.Tensor, grad_u: torch.Tensor) -> torch.Tensor:
+        """∞-norm per sample of ``u − clip(u − ∇_u J)`` (0 at a box-constrained stationary
+        point)."""
+        u = self.controls(z)
+        low, high = self.centre - self.half, self.centre + self.half
+        step = torch.minimum(torch.maximum(u - grad_u, low), high)
+        return (u - step).abs().flatten(1).amax(1)
+
+
+def _batched_lbfgs(
+    obj: _Objective,
+    z0: torch.Tensor,
+    max_iters: int,
+    gtol: float,
+    ftol: float,
+    history: int = LBFGS_HISTORY,
+    verbose: bool = False,
+    log: Callable[[str], None] = print,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """Independent L-BFGS on every row of ``z [B, D]`` (per-row memory and Armijo
+    backtracking). Returns ``(z, J [B], kkt [B], iterations)``."""
+    z = z0.clone()
+    b, d = z.shape
+    f, g, gu = obj.value_and_grad(z)
+    if not torch.all(torch.isfinite(f)):
+        bad = int((~torch.isfinite(f)).sum())
+        raise FloatingPointError(
+            f"the oracle's initial guess gives non-finite costs for {bad} states."
+        )
+    s_mem = torch.zeros(b, history, d, dtype=z.dtype)
+    y_mem = torch.zeros(b, history, d, dtype=z.dtype)
+    rho = torch.zeros(b, history, dtype=z.dtype)
+    slot = 0
+    done = torch.zeros(b, dtype=torch.bool)
+    stalls = torch.zeros(b, dtype=torch.long)  # consecutive iterations without progress
+    iters = 0
+    for it in range(max_iters):
+        iters = it + 1
+        kkt = obj.kkt_residual(z, gu)
+        done = done | (kkt < gtol)
+        if bool(done.all()):
+            iters = it
+            break
+        # two-loop recursion, newest to oldest (slots in ring order)
+        order = [(slot - 1 - i) % history for i in range(history)]
+        qv = g.clone()
+        alphas = {}
+        for j in order:
+            a = rho[:, j] * (s_mem[:, j] * qv).sum(1)
+            alphas[j] = a
+            qv = qv - a[:, None] * y_mem[:, j]
+        newest = order[0]
+        sy = (s_mem[:, newest] * y_mem[:, newest]).sum(1)
+        yy = (y_mem[:, newest] ** 2).sum(1)
+        gnorm = g.norm(dim=1).clamp_min(1e-300)
+        gamma = torch.where(rho[:, newest] > 0, sy / yy.clamp_min(1e-300), 1.0 / gnorm)
+        gamma = torch.where(rho[:, newest] > 0, gamma, torch.clamp(1.0 / gnorm, max=1.0))
+        r = gamma[:, None] * qv
+        for j in reversed(order):
+            beta = rho[:, j] * (y_mem[:, j] * r).sum(1)
+            r = r + s_mem[:, j] * (alphas[j] - beta)[:, None]
+        direction = -r
+        slope = (g * direction).sum(1)
+        bad_dir = ~(slope < 0) | ~torch.isfinite(slope)
+        if bool(bad_dir.any()):  # not a descent direction: reset that row's memory
+            direction[bad_dir] = -g[bad_dir] * torch.clamp(1.0 / gnorm[bad_dir], max=1.0)[:, None]
+            slope = (g * direction).sum(1)
+            rho[bad_dir] = 0.0
+            s_mem[bad_dir] = 0.0
+            y_mem[bad_dir] = 0.0
+        # cap the step in z (radians of the sin parameterisation), then per-row Armijo
+        # backtracking (rows that already satisfy it keep step 1)
+        dmax = direction.abs().amax(1, keepdim=True)
+        direction = direction * torch.clamp(MAX_STEP_Z / dmax.clamp_min(1e-300), max=1.0)
+        slope = (g * direction).sum(1)
+        step = torch.ones(b, dtype=z.dtype)
+        z_new = z + direction
+        f_new, g_new, gu_new = obj.value_and_grad(z_new)
+        ok = torch.isfinite(f_new) & (f_new <= f + ARMIJO_C1 * step * slope)
+        pending = ~ok & ~done
+        tries = 0
+        while bool(pending.any()) and tries < MAX_BACKTRACKS:
+            tries += 1
+            idx = pending.nonzero().squeeze(1)
+            step[idx] = step[idx] * 0.5
+            trial = z[idx] + step[idx, None] * direction[idx]
+            f_trial = obj.value(trial, idx)
+            accept = torch.isfinite(f_trial) & (
+                f_trial <= f[idx] + ARMIJO_C1 * step[idx] * slope[idx]
+            )
+            z_new[idx] = trial
+            f_new[idx] = f_trial
+            ok[idx] = accept
+            pending[idx] = ~accept
+        failed = ~ok  # no acceptable step: keep the old point
+        z_new = torch.where(failed[:, None], z, z_new)
+        if bool(((step < 1.0) & ok).any()):  # gradients at the backtracked points
+            f_new, g_new, gu_new = obj.value_and_grad(z_new)
+        f_new = torch.where(failed, f, f_new)
+        g_new = torch.where(failed[:, None], g, g_new)
+        gu_new = torch.where(failed[:, None, None], gu, gu_new)
+        s = z_new - z
+        y = g_new - g
+        sy = (s * y).sum(1)
+        good = ok & (sy > 1e-12 * s.norm(dim=1) * y.norm(dim=1)) & torch.isfinite(sy)
+        rho[:, slot] = torch.where(good, 1.0 / torch.where(good, sy, torch.ones_like(sy)), 0.0)
+        s_mem[:, slot] = torch.where(good[:, None], s, torch.zeros_like(s))
+        y_mem[:, slot] = torch.where(good[:, None], y, torch.zeros_like(y))
+        slot = (slot + 1) % history
+        tiny = (f - f_new).abs() <= ftol * torch.maximum(f.abs(), f_new.abs()).clamp_min(1e-300)
+        stalls = torch.where(failed | tiny, stalls + 1, torch.zeros_like(stalls))
+        if bool(failed.any()):  # restart those rows from steepest descent
+            rho[failed] = 0.0
+            s_mem[failed] = 0.0
+            y_mem[failed] = 0.0
+        done = done | (stalls >= STALL_ITERS)
+        z, f, g, gu = z_new, f_new, g_new, gu_new
+        if verbose and (it % 25 == 0 or it == max_iters - 1):
+            log(
+                f"  oracle it {it:4d}  mean J {float(f.mean()):.6g}  max KKT "
+                f"{float(obj.kkt_residual(z, gu).max()):.2e}  done {int(done.sum())}/{b}"
+            )
+    kkt = obj.kkt_residual(z, gu)
+    return z, f, kkt, iters
+
+
+def solve_oracle(
+    problem: ControlProblem,
+    q0: torch.Tensor,
+    *,
+    restarts: Sequence[str] | int | None = None,
+    max_iters: int | None = None,
+    seed: int = 0,
+    init: torch.Tensor | None = None,
+    gtol: float = 1e-7,
+    ftol: float = 1e-12,
+    verbose: bool = False,
+) -> OracleResult:
+    """Minimise ``J`` over piecewise-constant controls for every state of ``q0``.
+
+    :param problem: the control problem (its grid, integrator, costs and control box).
+    :param q0: initial states ``[B, n]`` (converted to float64).
+    :param restarts: initial guesses, as names for :func:`initial_controls` (e.g.
+        ``["zero", "switch-0.2"]``) or an int (the problem's default list, cut or padded
+        with seeded ``"random"`` ones to that many). Default: :data:`ORACLE_SETTINGS`.
+    :param max_iters: L-BFGS iterations per restart (default per problem).
+    :param seed: seeds the ``"random"`` initial guesses.
+    :param init: extra initial controls ``[B, N, m]`` or ``[R, B, N, m]`` (clipped to the
+        box, e.g. a policy's controls to polish), optimised as additional restarts.
+    :param gtol: a state has converged when the ∞-norm of its projected gradient in ``u``
+        (KKT residual) is below this.
+    :param ftol: ... or when one iteration lowers its ``J`` by less than this (relative).
+    :param verbose: print progress.
+    :return: :class:`OracleResult` with the best controls per state over all restarts.
+    """
+    if not isinstance(problem, ControlProblem):
+        raise TypeError(
+            f"problem must be a ControlProblem (e.g. pmp_agents.envs.get_problem(id)); "
+            f"received {type(problem).__name__}."
+        )
+    q0 = torch.as_tensor(q0).to(torch.float64)
+    if q0.ndim != 2 or q0.shape[1] != problem.state_dim:
+        raise ValueError(
+            f"q0 must have shape [B, {problem.state_dim}]; received {tuple(q0.shape)}."
+        )
+    t_start = time.perf_counter()
+    settings = _settings_for(problem)
+    names = list(settings["inits"])
+    if isinstance(restarts, int):
+        if restarts < 1:
+            raise ValueError(f"restarts must be >= 1; received {restarts}.")
+        names = (names + ["random"] * restarts)[:restarts]
+    elif restarts is not None:
+        names = list(restarts)
+    iters = int(settings["max_iters"] if max_iters is None else max_iters)
+    rng = np.random.default_rng(seed)
+    guesses = [initial_controls(problem, q0, name, rng) for name in names]
+    if init is not None:
+        extra = torch.as_tensor(init, dtype=torch.float64)
+        extra = extra[None] if extra.ndim == 3 else extra
+        expected = (q0.shape[0], problem.num_steps, problem.control_dim)
+        if extra.ndim != 4 or tuple(extra.shape[1:]) != expected:
+            raise ValueError(
+                f"init must have shape [B, N, m] = {list(expected)} or [R, B, N, m]; "
+                f"received {tuple(extra.shape)}."
+            )
+        for r in range(extra.shape[0]):
+            guesses.append(
+                problem.clip_control(extra[r].reshape(-1, expected[2])).reshape(expected)
+            )
+            names.append(f"init[{r}]")
+    b, n_restarts = q0.shape[0], len(guesses)
+    low, high = _box(problem)
+    centre, half = 0.5 * (low + high), 0.5 * (high - low)
+    u0 = torch.cat(guesses, 0)  # [R·B, N, m]
+    ratio = ((u0 - centre) / half).clamp(-1.0, 1.0)
+    z0 = torch.asin(ratio).reshape(u0.shape[0], -1)
+    obj = _Objective(problem, q0.repeat(n_restarts, 1))
+    z, cost, kkt, n_iter = _batched_lbfgs(obj, z0, iters, gtol, ftol, verbose=verbose, log=print)
+    cost = cost.reshape(n_restarts, b)
+    kkt = kkt.reshape(n_restarts, b)
+    best = cost.argmin(0)
+    controls_all = obj.controls(z).reshape(n_restarts, b, problem.num_steps, problem.control_dim)
+    arange = torch.arange(b)
+    controls = controls_all[best, arange].clone()
+    with torch.no_grad():
+        result = rollout(problem, q0, controls=controls)
+    total = result.total_cost.detach()
+    best_kkt = kkt[best, arange]
+    converged = best_kkt < max(gtol, 1e-5)
+    wall = time.perf_counter() - t_start
+    report = {
+        "iterations": n_iter,
+        "max_iters": iters,
+        "wall_s": wall,
+        "restarts": names,
+        "restart_costs": cost.tolist(),
+        "restart_mean_costs": cost.mean(1).tolist(),
+        "best_restart": best.tolist(),
+        "projected_grad_norm": best_kkt.tolist(),
+        "max_projected_grad_norm": float(best_kkt.max()),
+        "converged": converged.tolist(),
+        "n_converged": int(converged.sum()),
+        "n_states": b,
+        "mean_cost": float(total.mean()),
+        "objective_evaluations": obj.evals,
+        "gtol": gtol,
+        "ftol": ftol,
+        "method": "batched L-BFGS (per-state memory, Armijo backtracking), u = c + h·sin(z)",
+    }
+    if not math.isfinite(report["mean_cost"]):
+        raise FloatingPointError("the oracle ended with non-finite costs; see report.")
+    if verbose:
+        print(
+            f"oracle: mean J {report['mean_cost']:.6g} over {b} states, {n_restarts} restarts "
+            f"({', '.join(names)}), {n_iter} iterations, {wall:.1f} s, "
+            f"{report['n_converged']}/{b} converged "
+            f"(max KKT {report['max_projected_grad_norm']:.1e})"
+        )
+    return OracleResult(controls=controls, total_cost=total, rollout=result, report=report)
