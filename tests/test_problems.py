@@ -232,13 +232,17 @@ def test_gradcheck_dynamics_and_costs(name):
 def test_analytic_dynamics_jacobian_u_matches_autograd(name):
     pb = PROBLEMS[name]()
     q, u, _ = smooth_points(pb, 16, seed=6)
-    u = torch.cat([u, 3.0 * torch.as_tensor(pb._high_np, dtype=DT).expand(4, -1)])  # outside
+    high = torch.as_tensor(pb._high_np, dtype=DT)
+    low = torch.as_tensor(pb._low_np, dtype=DT)
+    edges = torch.stack([high, low, 3.0 * high, 3.0 * low])  # on the box, then outside
+    u = torch.cat([u, edges])
     q = torch.cat([q, q[:4]])
     analytic = pb.dynamics_jacobian_u(q, u)
     assert analytic.shape == (20, pb.state_dim, pb.control_dim)
     autograd = ControlProblem.dynamics_jacobian_u(pb, q, u)  # the generic default
     torch.testing.assert_close(analytic, autograd, rtol=1e-12, atol=1e-12)
-    assert analytic[16:].abs().max() == 0  # the clip has zero slope outside the box
+    assert analytic[16:18].abs().amax(1).min() > 0  # slope 1 on the closed box (clamp's)
+    assert analytic[18:].abs().max() == 0  # the clip has zero slope outside the box
     # and against central differences inside the box
     eps = 1e-6
     fd = (pb.dynamics(q[:16], u[:16] + eps) - pb.dynamics(q[:16], u[:16] - eps)) / (2 * eps)
@@ -278,6 +282,40 @@ def test_optimal_control_is_the_box_constrained_argmin(name):
     h_star = pb.hamiltonian(q, p, u_star)
     assert torch.all(h_star <= h_grid + 1e-10 * (1 + h_grid.abs()))
     torch.testing.assert_close(u_star, u_grid, rtol=0, atol=spacing)
+
+
+class _ShiftedBox(ControlProblem):
+    """A user-style problem (generic autograd f_u) whose box [1, 3] does not contain 0."""
+
+    state_dim, control_dim = 1, 1
+    control_low, control_high = (1.0,), (3.0,)
+    control_weights = (1.0,)
+
+    def dynamics(self, q, u):
+        return torch.sin(q) + self.clip_control(u)
+
+    def running_cost(self, q, u):
+        return q[:, 0] ** 2 + self.clip_control(u)[:, 0] ** 2
+
+    def terminal_cost(self, q):
+        return q[:, 0] ** 2
+
+    def sample_initial_states(self, n, split="train", rng=None):
+        return torch.as_tensor(rng.uniform(-1, 1, size=(n, 1)))
+
+
+def test_optimal_control_of_a_user_problem_with_a_box_away_from_zero():
+    pb = _ShiftedBox()
+    gen = np.random.default_rng(12)
+    q = torch.as_tensor(gen.uniform(-1, 1, size=(64, 1)))
+    p = torch.as_tensor(gen.uniform(-9, 1, size=(64, 1)))
+    u_star = pb.optimal_control(q, p)
+    torch.testing.assert_close(u_star, torch.clamp(-p / 2, 1.0, 3.0))  # clip(−½R⁻¹f_uᵀp)
+    interior = (u_star[:, 0] > 1) & (u_star[:, 0] < 3)
+    assert 0.2 < interior.double().mean() < 0.8
+    u_grid, h_grid, spacing = brute_force_u(pb, q, p)
+    torch.testing.assert_close(u_star, u_grid, rtol=0, atol=spacing)
+    assert torch.all(pb.hamiltonian(q, p, u_star) <= h_grid + 1e-12)
 
 
 @pytest.mark.parametrize("name", ["Pendulum-cont", "CartPole-cont", "LQR-r1"])
