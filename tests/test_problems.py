@@ -489,3 +489,15 @@ def test_substeps_are_measured_for_the_problems_own_parameters():
     soft = _StiffPendulum(gain=1.0, dt=0.1)
     assert stiff.substeps == measure_substeps(_StiffPendulum(gain=100.0, dt=0.1, substeps=1))
     assert stiff.substeps > soft.substeps == PendulumProblem(dt=0.1).substeps
+
+
+@pytest.mark.parametrize("name", ["Pendulum-cont", "CartPole-cont", "MountainCar-cont", "LQR-r1"])
+def test_reduced_hamiltonian_has_exact_second_derivatives_inside_the_box(name):
+    """The flow of h needs ∂h/∂p, ∂h/∂q differentiable (create_graph): u*(q, p) must carry
+    its graph, e.g. ∂²h/∂p² = −½ f_u R⁻¹ f_uᵀ where the box is inactive."""
+    pb = PROBLEMS[name]()
+    q, _, p = smooth_points(pb, 3, seed=13)
+    p = 0.05 * P_SCALE[name] * p
+    assert torch.all(pb.optimal_control(q, p).abs() < torch.as_tensor(pb._high_np))
+    q, p = q.requires_grad_(True), p.requires_grad_(True)
+    assert torch.autograd.gradgradcheck(pb.reduced_hamiltonian, (q, p))
