@@ -1,0 +1,223 @@
+"""Networks of NeuralPMP (paper §4, appendix A).
+
+* :class:`HamiltonianNet` ``h_θ(q, p) -> [B]`` (also the phase-2 decoder Hamiltonian ``h_λ``),
+* :class:`AdjointNet` ``P_φ(q0) -> p0`` (optionally time-conditioned, ``P(q, t)``),
+* :class:`HamiltonianEncoder` ``E(q_T, p_T) -> (μ, log σ²)`` and
+  :class:`HamiltonianDecoder` ``D(z) -> (q̂_T, p̂_T)``.
+
+Architecture lists are hidden widths; a final linear layer maps to the output size. The
+Hamiltonian nets use a smooth activation (tanh by default; ReLU would make the flow's
+Jacobian vanish almost everywhere). Every net carries fixed input/output scales as buffers
+(saved with the weights): ``h(q, p) = h_scale · MLP((q − q_shift)/q_scale, p/p_scale)``.
+With unit scales (the paper preset) this is the plain MLP of the paper.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+__all__ = [
+    "ACTIVATIONS",
+    "mlp",
+    "HamiltonianNet",
+    "AdjointNet",
+    "HamiltonianEncoder",
+    "HamiltonianDecoder",
+]
+
+#: activation names accepted by the nets
+ACTIVATIONS = {"tanh": nn.Tanh, "softplus": nn.Softplus, "elu": nn.ELU, "relu": nn.ReLU}
+
+
+def _activation(name: str) -> type[nn.Module]:
+    if name not in ACTIVATIONS:
+        raise ValueError(
+            f"unknown activation {name!r}; valid activations: {', '.join(ACTIVATIONS)}."
+        )
+    return ACTIVATIONS[name]
+
+
+def mlp(
+    in_dim: int, hidden: Sequence[int], out_dim: int, activation: str = "tanh"
+) -> nn.Sequential:
+    """Linear → activation → ... → Linear(out_dim); ``hidden`` are the hidden widths."""
+    act = _activation(activation)
+    layers: list[nn.Module] = []
+    last = in_dim
+    for width in hidden:
+        if int(width) != width or width < 1:
+            raise ValueError(f"hidden widths must be positive integers; received {list(hidden)}.")
+        layers += [nn.Linear(last, int(width)), act()]
+        last = int(width)
+    layers.append(nn.Linear(last, out_dim))
+    return nn.Sequential(*layers)
+
+
+def _activation_derivative(act: nn.Module, a: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """``act'(a)`` given the pre-activation ``a`` and ``z = act(a)``."""
+    if isinstance(act, nn.Tanh):
+        return 1.0 - z * z
+    if isinstance(act, nn.Softplus):
+        return torch.sigmoid(a * act.beta)
+    if isinstance(act, nn.ELU):
+        return torch.where(a > 0, torch.ones_like(a), z + act.alpha)
+    if isinstance(act, nn.ReLU):
+        return (a > 0).to(a.dtype)
+    raise TypeError(f"no derivative known for activation {type(act).__name__}.")
+
+
+class _Scaled(nn.Module):
+    """Holds the fixed normalisation buffers of a net."""
+
+    def __init__(self, state_dim: int) -> None:
+        super().__init__()
+        self.state_dim = state_dim
+        self.register_buffer("q_shift", torch.zeros(state_dim))
+        self.register_buffer("q_scale", torch.ones(state_dim))
+        self.register_buffer("p_scale", torch.ones(state_dim))
+
+    def set_scales(
+        self,
+        q_shift: torch.Tensor | None = None,
+        q_scale: torch.Tensor | None = None,
+        p_scale: torch.Tensor | None = None,
+    ) -> None:
+        """Set the normalisation (``[n]`` tensors; scales must be positive)."""
+        for name, value in (("q_shift", q_shift), ("q_scale", q_scale), ("p_scale", p_scale)):
+            if value is None:
+                continue
+            value = torch.as_tensor(value, dtype=self.q_scale.dtype).reshape(self.state_dim)
+            if name != "q_shift" and not bool((value > 0).all()):
+                raise ValueError(f"{name} must be positive; received {value.tolist()}.")
+            getattr(self, name).copy_(value)
+
+
+class HamiltonianNet(_Scaled):
+    """Reduced Hamiltonian ``h(q, p) -> [B]``: an MLP on ``(q, p)`` with fixed scaling.
+
+    :param state_dim: ``n``.
+    :param hidden: hidden widths (paper: Pendulum/MountainCar ``[8, 16, 32]``, CartPole
+        ``[16, 32, 64, 8]``).
+    :param activation: smooth activation name (default ``"tanh"``).
+    """
+
+    def __init__(
+        self, state_dim: int, hidden: Sequence[int] = (8, 16, 32), activation: str = "tanh"
+    ) -> None:
+        super().__init__(state_dim)
+        self.net = mlp(2 * state_dim, hidden, 1, activation)
+        self.register_buffer("h_scale", torch.ones(()))
+
+    def forward(self, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """``q [B, n]``, ``p [B, n]`` → ``h [B]``."""
+        x = torch.cat([(q - self.q_shift) / self.q_scale, p / self.p_scale], dim=-1)
+        return self.h_scale * self.net(x).squeeze(-1)
+
+    def gradients(self, q: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(∂h/∂q, ∂h/∂p)``, each ``[B, n]``, by explicit backpropagation through the MLP.
+
+        The same numbers as :func:`torch.autograd.grad` of :meth:`forward` (tested), but
+        written with ordinary differentiable ops, so a flow built on it backpropagates with
+        one autograd level instead of double backward: about 3x faster for the paper's
+        tiny nets (see ``pmp_agents/benchmark/neural_pmp_speed.py``).
+        """
+        x = torch.cat([(q - self.q_shift) / self.q_scale, p / self.p_scale], dim=-1)
+        layers = list(self.net)
+        linears = [m for m in layers if isinstance(m, nn.Linear)]
+        acts = [m for m in layers if not isinstance(m, nn.Linear)]
+        derivs = []
+        z = x
+        for lin, act in zip(linears[:-1], acts):
+            a = torch.nn.functional.linear(z, lin.weight, lin.bias)
+            z = act(a)
+            derivs.append(_activation_derivative(act, a, z))
+        g = linears[-1].weight.expand(x.shape[0], -1)  # [B, d_L]
+        for lin, d in zip(reversed(linears[:-1]), reversed(derivs)):
+            g = (g * d) @ lin.weight
+        n = self.state_dim
+        return self.h_scale * g[:, :n] / self.q_scale, self.h_scale * g[:, n:] / self.p_scale
+
+
+class AdjointNet(_Scaled):
+    """Adjoint net ``P(q) -> p [B, n]`` (``time_input=True``: ``P(q, t)`` with ``t/T``).
+
+    :param state_dim: ``n``.
+    :param hidden: hidden widths (paper: Pendulum/MountainCar ``[8, 16, 32]``, CartPole
+        ``[16, 32, 32]``).
+    :param time_input: condition on the time fraction ``t/T ∈ [0, 1]`` (an extra input).
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        hidden: Sequence[int] = (8, 16, 32),
+        activation: str = "tanh",
+        time_input: bool = False,
+    ) -> None:
+        super().__init__(state_dim)
+        self.time_input = bool(time_input)
+        self.net = mlp(state_dim + int(self.time_input), hidden, state_dim, activation)
+
+    def forward(self, q: torch.Tensor, t_frac: torch.Tensor | float | None = None) -> torch.Tensor:
+        """``q [B, n]`` (and ``t/T`` as ``[B]`` or a float) → ``p [B, n]``."""
+        x = (q - self.q_shift) / self.q_scale
+        if self.time_input:
+            if t_frac is None:
+                raise ValueError("this AdjointNet is time-conditioned: pass t_frac = t/T.")
+            tt = torch.as_tensor(t_frac, dtype=q.dtype, device=q.device)
+            tt = tt.reshape(-1, 1).expand(q.shape[0], 1)
+            x = torch.cat([x, tt], dim=-1)
+        return self.p_scale * self.net(x)
+
+
+class HamiltonianEncoder(_Scaled):
+    """Phase-2 encoder ``E(q, p) -> (μ [B, d], log σ² [B, d])``.
+
+    Shared layers, then separate mean and log-variance heads (paper: Pendulum/MountainCar
+    shared ``[32]``, heads ``[8]``; CartPole shared ``[64]``, heads ``[16]``).
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        latent_dim: int = 2,
+        shared: Sequence[int] = (32,),
+        mean_hidden: Sequence[int] = (8,),
+        logvar_hidden: Sequence[int] = (8,),
+        activation: str = "tanh",
+    ) -> None:
+        super().__init__(state_dim)
+        if not shared:
+            raise ValueError("the encoder needs at least one shared layer.")
+        act = _activation(activation)
+        body = mlp(2 * state_dim, list(shared)[:-1], int(shared[-1]), activation)
+        self.shared = nn.Sequential(*body, act())
+        self.mean_head = mlp(int(shared[-1]), mean_hidden, latent_dim, activation)
+        self.logvar_head = mlp(int(shared[-1]), logvar_hidden, latent_dim, activation)
+
+    def forward(self, q: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([(q - self.q_shift) / self.q_scale, p / self.p_scale], dim=-1)
+        hidden = self.shared(x)
+        return self.mean_head(hidden), self.logvar_head(hidden)
+
+
+class HamiltonianDecoder(_Scaled):
+    """Phase-2 decoder ``D(z [B, d]) -> (q̂ [B, n], p̂ [B, n])`` (paper hidden ``[8, 32]``)."""
+
+    def __init__(
+        self,
+        state_dim: int,
+        latent_dim: int = 2,
+        hidden: Sequence[int] = (8, 32),
+        activation: str = "tanh",
+    ) -> None:
+        super().__init__(state_dim)
+        self.net = mlp(latent_dim, hidden, 2 * state_dim, activation)
+
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        y = self.net(z)
+        n = self.state_dim
+        return y[..., :n] * self.q_scale + self.q_shift, y[..., n:] * self.p_scale

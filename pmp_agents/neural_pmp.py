@@ -1,0 +1,1373 @@
+"""NeuralPMP (paper §4) with the Stable-Baselines3 API.
+
+See :class:`NeuralPMP`.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import json
+import math
+import pathlib
+import time
+import warnings
+import zipfile
+from typing import Any, ClassVar, TypeVar
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ProgressBarCallback
+from stable_baselines3.common.type_aliases import MaybeCallback
+from stable_baselines3.common.vec_env import (
+    DummyVecEnv,
+    VecEnv,
+    VecEnvWrapper,
+    VecFrameStack,
+    VecNormalize,
+)
+
+from pmp_agents.envs import ENV_IDS, ControlProblem, resolve_problem
+from pmp_agents.flows import hamiltonian_flow, validate_solver
+from pmp_agents.policies import HamiltonianPolicy, default_architecture
+
+__all__ = ["NeuralPMP", "PRESETS", "REQUIRED_PROBLEM_MEMBERS"]
+
+SelfNeuralPMP = TypeVar("SelfNeuralPMP", bound="NeuralPMP")
+
+#: members a control problem must offer (SPEC §2); checked on construction
+REQUIRED_PROBLEM_MEMBERS = (
+    "state_dim",
+    "control_dim",
+    "horizon",
+    "dt",
+    "time_grid",
+    "dynamics",
+    "running_cost",
+    "terminal_cost",
+    "terminal_cost_grad",
+    "optimal_control",
+    "eval_cost",
+    "sample_initial_states",
+    "integrate_interval",
+    "clip_control",
+    "config",
+    "spec_id",
+)
+
+#: hyper-parameter presets; ``NeuralPMP(..., preset=...)`` fills every unset argument
+PRESETS: dict[str, dict[str, Any]] = {
+    # the paper's method as specified (SPEC §3), the ablation row
+    "paper": {
+        "loss_type": "smooth_l1",
+        "alpha1": 0.1,
+        "alpha2": 1.0,
+        "beta1": 10.0,
+        "beta2": 1.0,
+        "cost_weight": 0.0,
+        "gradient_matching": 0.0,
+        "normalize": False,
+        "cost_search": False,
+        "hamiltonian_batch_size": 32,
+        "gradient_steps": 1,
+        "hamiltonian_learning_rate": None,
+        "exploration_noise": 0.0,
+        "bounded_replay": False,
+        "backward_hamiltonian_matching": 0.0,
+        "init_decoder_from_phase1": False,
+        "keep_best": False,
+        "control_mode": "open_loop",
+        "forward_iterations": 600,
+        "backward_iterations": 300,
+        "warmup_iterations": 0,
+        "search_interval": 25,
+    },
+    # the default: accurate h on a bounded replay + costate chosen by predicted cost
+    "ours": {
+        "loss_type": "mse",
+        "alpha1": 0.0,
+        "alpha2": 0.0,
+        "beta1": 10.0,
+        "beta2": 1.0,
+        "cost_weight": 0.0,
+        "gradient_matching": 1.0,
+        "normalize": True,
+        "cost_search": True,
+        "hamiltonian_batch_size": 256,
+        "gradient_steps": 4,
+        "hamiltonian_learning_rate": 3e-3,
+        "exploration_noise": 0.3,
+        "bounded_replay": True,
+        "backward_hamiltonian_matching": 10.0,
+        "init_decoder_from_phase1": True,
+        "keep_best": True,
+        "control_mode": "costate_feedback_midpoint",
+        "forward_iterations": 600,
+        "backward_iterations": 150,
+        "warmup_iterations": 100,
+        "search_interval": 25,
+    },
+}
+
+_LOSS_TYPES = ("mse", "smooth_l1")
+_PHASES = ("forward", "backward", "both")
+_FORMAT_KEY = "neural_pmp_format"
+_FORMAT_VERSION = 1
+
+
+class _TimestepProgressBar(ProgressBarCallback):
+    """SB3's progress bar, advanced by the timesteps of each NeuralPMP iteration."""
+
+    def _on_training_start(self) -> None:
+        super()._on_training_start()
+        self._last = self.model.num_timesteps
+
+    def _on_step(self) -> bool:
+        self.pbar.update(self.model.num_timesteps - self._last)
+        self._last = self.model.num_timesteps
+        return True
+
+
+def _problem_from_env(env: Any) -> ControlProblem:
+    """The control problem behind a (vectorised, wrapped) env, or a clear error."""
+    if isinstance(env, VecEnv):
+        wrapper = env
+        while isinstance(wrapper, VecEnvWrapper):
+            if isinstance(wrapper, (VecNormalize, VecFrameStack)):
+                raise ValueError(
+                    f"received an env wrapped in {type(wrapper).__name__}, which changes the "
+                    "observed state q; NeuralPMP needs the raw state (its nets act on the "
+                    "control problem's q and it normalises internally). To fix, pass the env "
+                    "without that wrapper."
+                )
+            wrapper = wrapper.venv
+        if isinstance(wrapper, DummyVecEnv):
+            for inner in wrapper.envs:
+                _reject_observation_wrappers(inner)
+        try:
+            problems = env.get_attr("problem")
+        except AttributeError:
+            problems = [None]
+        problem = problems[0]
+    else:
+        _reject_observation_wrappers(env)
+        problem = getattr(getattr(env, "unwrapped", env), "problem", None)
+    if problem is None:
+        raise TypeError(
+            f"the env {env!r} has no control problem: NeuralPMP needs `env.unwrapped.problem` "
+            f"with members {', '.join(REQUIRED_PROBLEM_MEMBERS)} (missing: all). To fix, use "
+            f"one of the ids {', '.join(ENV_IDS)} or wrap your problem: "
+            "pmp_agents.ControlEnv(MyProblem())."
+        )
+    missing = [m for m in REQUIRED_PROBLEM_MEMBERS if not hasattr(problem, m)]
+    if missing:
+        raise TypeError(
+            f"the env's problem {type(problem).__name__} lacks the control-problem members "
+            f"{missing}; NeuralPMP needs {', '.join(REQUIRED_PROBLEM_MEMBERS)}. To fix, "
+            "subclass pmp_agents.ControlProblem (it supplies defaults for most of them)."
+        )
+    return problem
+
+
+def _reject_observation_wrappers(env: Any) -> None:
+    e = env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, gym.ObservationWrapper) or "FrameStack" in type(e).__name__:
+            raise ValueError(
+                f"received an env wrapped in {type(e).__name__}, which changes the observed "
+                "state q; NeuralPMP needs the raw state. To fix, remove that wrapper."
+            )
+        e = e.env
+
+
+def _problem_spec(problem: ControlProblem) -> dict[str, Any]:
+    return {"spec_id": problem.spec_id, "config": dict(problem.config())}
+
+
+class NeuralPMP(BaseAlgorithm):
+    """NeuralPMP: reduced-Hamiltonian learning with PMP (paper §4), SB3 API.
+
+    Phase 1 (``Forward(T)``) learns the reduced Hamiltonian ``h_θ(q, p)`` and the adjoint
+    net ``P_φ(q0)``; phase 2 (``Backward(T)``) a Hamiltonian VAE with a decoder
+    Hamiltonian ``h_λ``. The model acts by flowing ``(q0, P_φ(q0))`` under the acting
+    Hamiltonian (``h_λ`` after phase 2, else ``h_θ``) and applying
+    ``u* = argmin_u H(q̂, p̂, u)`` (the env's exact ``optimal_control``). An untrained model
+    is the paper's "Random Hamiltonian" (seeded nets); :attr:`completed_phases` tells which
+    phases a model has finished.
+
+    **Presets.** ``preset="paper"`` is the paper's method as specified (SPEC §3: losses
+    α1‖P_φ(q0) − ∇g(q0)‖² + α2‖p_T − ∇g(q_T)‖² + β1‖h_θ − (p·f(q,û) + l(q,û))‖² with
+    smooth-L1, replay memory along the flow, left-endpoint ``u*``, open loop). Measured in
+    the true dynamics it controls *worse than zero control*: its loss cannot tell PMP
+    extremals apart (SPEC §3). ``preset="ours"`` (default) is the smallest change we found
+    that really controls:
+
+    1. ``h_θ`` is fitted on a *bounded* replay distribution (nodes whose normalised
+       ``|q|``/``|p|`` exceed 3 are dropped), with normalised inputs (``q``, ``p`` scales
+       from constant-control rollouts of the train states and from ``∇g`` and the control
+       sensitivity), MSE on value *and gradient matching*: by the envelope theorem
+       ``∂h/∂p = f(q, û)`` and ``∂h/∂q = ∂H/∂q(q, p, û)`` exactly;
+    2. the costate is chosen by cost: multi-start shooting (a cross-entropy search over
+       ``p0`` on the model's own flow) keeps the extremal with the lowest cost *predicted
+       along the learned flow*, ``Ĵ = ∫ (h − p·∂h/∂p) dt + g(q̂_T)`` (the running cost
+       follows from ``h`` itself: ``l = h − p·f`` at ``û``), and ``P_φ`` is trained on Ĵ
+       (gradient through the flow) plus distillation of the searched costates;
+    3. acting re-anchors the flow on the observed state every interval (costate feedback)
+       and applies ``u*`` at the interval's midpoint;
+    4. the best checkpoint on a fixed batch of *train-split* states (true-dynamics J) is
+       kept; phase 2 starts ``h_λ`` from ``h_θ`` and keeps matching it to the replay
+       targets (otherwise nothing ties ``h_λ`` to the true ``h`` between the ends).
+
+    **Control modes** (:data:`CONTROL_MODES`): ``open_loop`` (the paper: one flow from
+    ``(q0, P_φ(q0))``), ``costate_feedback`` (carry ``p̂``, re-anchor ``q̂`` on the
+    observed ``q`` every interval), ``adjoint_feedback`` (``p = P_φ(q_t)``),
+    ``time_adjoint_feedback`` (``p = P(q_t, t)``, a time-conditioned adjoint net distilled
+    from the flows), each with ``u*`` at the left end of the interval (the paper) or at its
+    ``_midpoint``. Default ``costate_feedback_midpoint`` for ``ours``, ``open_loop`` for
+    ``paper``. Measured true-dynamics J (2000 test states, seed 0; see
+    ``pmp_agents/benchmark/neural_pmp_ablation.py``; numbers in
+    ``/work/notes/neuralpmp_findings.md``): chosen as the best mode on Pendulum-cont and
+    CartPole-cont.
+
+    **Timesteps.** One query of the black box at one point is one timestep: phase 1 counts
+    every stored tuple ``(q, p, û, f(q,û), l(q,û))`` and every terminal-cost query of the
+    cost search; phase 2 counts the states encoded. Evaluation batches do not count.
+    ``learn(total_timesteps=None)`` runs the preset's iteration counts ("paper settings":
+    640 train states, batch 32, Adam 1e-3).
+
+    **Departures from the paper's text** (SPEC §3): its second term is written
+    ``‖P_φ(q_T) − p_T‖²``; we use the PMP condition ``‖p_T − ∇g(q_T)‖²`` (as its code
+    does); ``f̂ = f(q, û)``; ``p0* = ∇g(q0)`` (the reference's choice; ``alpha1=0`` is the
+    PMP-consistent option); ``û`` is the exact box-constrained argmin. By default β1 trains
+    ``h_θ`` only and α1/α2 train ``P_φ`` only (``joint=True``: the paper's L(θ, φ) on all).
+
+    :param env: env id (e.g. ``"Pendulum-cont"``), ``gymnasium.Env`` or ``VecEnv`` whose
+        ``unwrapped.problem`` is a control problem.
+    :param policy: ``"HamiltonianPolicy"`` (or the class).
+    :param preset: ``"ours"`` (default) or ``"paper"``; explicit arguments override it.
+    :param learning_rate: Adam learning rate of ``P_φ`` and of phase 2 (paper 1e-3).
+    :param hamiltonian_learning_rate: Adam learning rate of ``h_θ`` (None: ``learning_rate``).
+    :param n_train_states: size of the fixed pool of train states (paper 640).
+    :param batch_size: ``q0`` per iteration (paper 32).
+    :param hamiltonian_batch_size: replay tuples per ``h_θ`` step.
+    :param gradient_steps: ``h_θ`` steps per iteration.
+    :param buffer_size: replay memory capacity (FIFO; not saved with the model).
+    :param alpha1: weight of ``‖P_φ(q0) − p0*‖²``, ``p0* = ∇g(q0)``.
+    :param alpha2: weight of the terminal condition ``‖p_T − ∇g(q_T)‖²``.
+    :param beta1: weight of Hamiltonian matching ``‖h_θ − (p·f + l)‖²``.
+    :param beta2: weight of the phase-2 KL term.
+    :param cost_weight: weight of the predicted cost Ĵ in ``P_φ``'s loss (ours).
+    :param gradient_matching: weight of ``‖∇h_θ − (∂H/∂q, f)‖²`` (ours).
+    :param loss_type: ``"mse"`` or ``"smooth_l1"`` (β = 1).
+    :param normalize: normalised net inputs and loss scales (ours).
+    :param cost_search: multi-start search of ``p0`` by predicted cost (ours).
+    :param exploration_noise: std of the costate noise (in ``p`` scales) of the data flows.
+    :param bounded_replay: drop replay nodes outside 3 scales.
+    :param backward_hamiltonian_matching: weight of Hamiltonian matching for ``h_λ``.
+    :param init_decoder_from_phase1: start ``h_λ`` as a copy of ``h_θ``.
+    :param keep_best: keep the best checkpoint by true J on a fixed train-split batch.
+    :param joint: train ``h_θ`` and ``P_φ`` on the sum of all phase-1 terms.
+    :param control_mode: one of :data:`CONTROL_MODES` (settable attribute).
+    :param solver: flow solver ``"rk4"`` (default), ``"odeint"`` or ``"odeint_adjoint"``.
+    :param solver_method: torchdiffeq method for the ``odeint`` solvers.
+    :param substeps: RK4 steps per control interval in training flows.
+    :param forward_iterations: phase-1 iterations of ``learn(None)``.
+    :param backward_iterations: phase-2 iterations of ``learn(None)``.
+    :param warmup_iterations: phase-1 iterations that only fit ``h_θ`` (ours).
+    :param backward_budget_fraction: share of ``total_timesteps`` for phase 2 when
+        ``phase="both"`` (phase 1 runs until its share is spent).
+    :param eval_interval: iterations between evaluations on the fixed batches.
+    :param n_eval_states: size of the fixed test batch for the ``eval/`` scalars.
+    :param tensorboard_log: TensorBoard log folder (None: no TensorBoard).
+    :param policy_kwargs: network sizes (see :class:`HamiltonianPolicy`); defaults per env
+        from the paper's appendix A.
+    :param verbose: 0 silent, 1 SB3 tables, 2 debug.
+    :param seed: seed of torch, numpy and the state pools.
+    :param device: torch device (``"cpu"``; the nets are tiny).
+    """
+
+    policy_aliases: ClassVar[dict[str, type[HamiltonianPolicy]]] = {
+        "HamiltonianPolicy": HamiltonianPolicy
+    }
+    #: valid values of :attr:`control_mode`
+    CONTROL_MODES: ClassVar[tuple[str, ...]] = (
+        "open_loop",
+        "open_loop_midpoint",
+        "costate_feedback",
+        "costate_feedback_midpoint",
+        "adjoint_feedback",
+        "adjoint_feedback_midpoint",
+        "time_adjoint_feedback",
+        "time_adjoint_feedback_midpoint",
+    )
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = PRESETS
+    policy: HamiltonianPolicy
+
+    def __init__(
+        self,
+        env: Any = None,
+        policy: str | type[HamiltonianPolicy] = "HamiltonianPolicy",
+        preset: str = "ours",
+        learning_rate: float = 1e-3,
+        hamiltonian_learning_rate: float | None | str = "preset",
+        n_train_states: int = 640,
+        batch_size: int = 32,
+        hamiltonian_batch_size: int | None = None,
+        gradient_steps: int | None = None,
+        buffer_size: int = 20_000,
+        alpha1: float | None = None,
+        alpha2: float | None = None,
+        beta1: float | None = None,
+        beta2: float | None = None,
+        cost_weight: float | None = None,
+        gradient_matching: float | None = None,
+        loss_type: str | None = None,
+        normalize: bool | None = None,
+        cost_search: bool | None = None,
+        exploration_noise: float | None = None,
+        bounded_replay: bool | None = None,
+        backward_hamiltonian_matching: float | None = None,
+        init_decoder_from_phase1: bool | None = None,
+        keep_best: bool | None = None,
+        joint: bool = False,
+        control_mode: str | None = None,
+        solver: str = "rk4",
+        solver_method: str | None = None,
+        substeps: int = 1,
+        forward_iterations: int | None = None,
+        backward_iterations: int | None = None,
+        warmup_iterations: int | None = None,
+        search_interval: int | None = None,
+        search_states: int = 32,
+        search_samples: int = 64,
+        search_rounds: int = 4,
+        backward_budget_fraction: float = 0.025,
+        eval_interval: int = 50,
+        n_eval_states: int = 200,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: torch.device | str = "cpu",
+        _init_setup_model: bool = True,
+    ) -> None:
+        # NeuralPMP("HamiltonianPolicy", env) (SB3's positional order) also works
+        if (
+            isinstance(env, str)
+            and env in self.policy_aliases
+            and not (isinstance(policy, str) and policy in self.policy_aliases)
+        ):
+            env, policy = policy, env
+        if isinstance(env, type) and issubclass(env, HamiltonianPolicy):
+            env, policy = policy, env
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}.")
+        self._env_problem: ControlProblem | None = None
+        if isinstance(env, str):
+            if env not in ENV_IDS and env not in gym.registry:
+                raise ValueError(
+                    f"unknown env id {env!r}; valid ids: {', '.join(ENV_IDS)} (or any registered "
+                    "Gymnasium id whose env carries a control problem)."
+                )
+            env = gym.make(env)
+        if env is not None:
+            self._env_problem = _problem_from_env(env)
+        super().__init__(
+            policy=policy,
+            env=env,
+            learning_rate=learning_rate,
+            policy_kwargs=policy_kwargs,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            support_multi_env=True,
+            monitor_wrapper=True,
+            seed=seed,
+            supported_action_spaces=(gym.spaces.Box,),
+        )
+        if not (
+            isinstance(self.policy_class, type) and issubclass(self.policy_class, HamiltonianPolicy)
+        ):
+            raise TypeError(
+                f"NeuralPMP needs a HamiltonianPolicy; received policy {self.policy_class!r}. "
+                "To fix, pass policy='HamiltonianPolicy'."
+            )
+        self.algorithm_name = "NeuralPMP"
+        setattr(self, _FORMAT_KEY, _FORMAT_VERSION)
+        cfg = dict(PRESETS[preset])
+        given = {
+            "alpha1": alpha1,
+            "alpha2": alpha2,
+            "beta1": beta1,
+            "beta2": beta2,
+            "cost_weight": cost_weight,
+            "gradient_matching": gradient_matching,
+            "loss_type": loss_type,
+            "normalize": normalize,
+            "cost_search": cost_search,
+            "hamiltonian_batch_size": hamiltonian_batch_size,
+            "gradient_steps": gradient_steps,
+            "exploration_noise": exploration_noise,
+            "bounded_replay": bounded_replay,
+            "backward_hamiltonian_matching": backward_hamiltonian_matching,
+            "init_decoder_from_phase1": init_decoder_from_phase1,
+            "keep_best": keep_best,
+            "control_mode": control_mode,
+            "forward_iterations": forward_iterations,
+            "backward_iterations": backward_iterations,
+            "warmup_iterations": warmup_iterations,
+            "search_interval": search_interval,
+        }
+        if hamiltonian_learning_rate != "preset":
+            given["hamiltonian_learning_rate"] = hamiltonian_learning_rate
+        cfg.update({k: v for k, v in given.items() if v is not None})
+        if cfg["loss_type"] not in _LOSS_TYPES:
+            raise ValueError(
+                f"unknown loss_type {cfg['loss_type']!r}; valid: {', '.join(_LOSS_TYPES)}."
+            )
+        for name in ("alpha1", "alpha2", "beta1", "beta2", "cost_weight", "gradient_matching"):
+            value = float(cfg[name])
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite weight >= 0; received {cfg[name]!r}.")
+            cfg[name] = value
+        for name, value in (
+            ("n_train_states", n_train_states),
+            ("batch_size", batch_size),
+            ("buffer_size", buffer_size),
+            ("substeps", substeps),
+            ("eval_interval", eval_interval),
+            ("n_eval_states", n_eval_states),
+            ("hamiltonian_batch_size", cfg["hamiltonian_batch_size"]),
+            ("gradient_steps", cfg["gradient_steps"]),
+        ):
+            if int(value) != value or value < 1:
+                raise ValueError(f"{name} must be a positive integer; received {value!r}.")
+        if not 0.0 <= backward_budget_fraction < 1.0:
+            raise ValueError(
+                f"backward_budget_fraction must be in [0, 1); received {backward_budget_fraction}."
+            )
+        self.solver, self.solver_method = validate_solver(solver, solver_method)
+        self.preset = preset
+        self.hamiltonian_learning_rate = cfg.pop("hamiltonian_learning_rate")
+        mode = cfg.pop("control_mode")
+        self.__dict__.update(cfg)
+        self.n_train_states = int(n_train_states)
+        self.batch_size = int(batch_size)
+        self.buffer_size = int(buffer_size)
+        self.joint = bool(joint)
+        self.substeps = int(substeps)
+        self.backward_budget_fraction = float(backward_budget_fraction)
+        self.eval_interval = int(eval_interval)
+        self.search_states = int(search_states)
+        self.search_samples = int(search_samples)
+        self.search_rounds = int(search_rounds)
+        self._cost_queries = 0
+        self.n_eval_states = int(n_eval_states)
+        self._control_mode = "open_loop"
+        self.control_mode = mode
+        self._completed: list[str] = []
+        self._iterations = {"forward": 0, "backward": 0}
+        self.problem_spec = (
+            _problem_spec(self._env_problem) if self._env_problem is not None else None
+        )
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def control_mode(self) -> str:
+        """How the model acts (one of :data:`CONTROL_MODES`; settable)."""
+        return self._control_mode
+
+    @control_mode.setter
+    def control_mode(self, value: str) -> None:
+        if value not in self.CONTROL_MODES:
+            raise ValueError(
+                f"unknown control_mode {value!r}; valid modes: {', '.join(self.CONTROL_MODES)}."
+            )
+        self._control_mode = value
+
+    @property
+    def completed_phases(self) -> tuple[str, ...]:
+        """Completed phases in order, a subset of ``("forward", "backward")``; ``()`` is
+        the Random Hamiltonian."""
+        return tuple(p for p in ("forward", "backward") if p in self._completed)
+
+    @property
+    def problem(self) -> ControlProblem:
+        """The control problem (from the env, or rebuilt from the saved spec)."""
+        return self._problem
+
+    @property
+    def observe_time(self) -> bool:
+        """Whether observations carry ``t/T`` as a last entry."""
+        return self.observation_space.shape[0] == self._problem.state_dim + 1
+
+    # ------------------------------------------------------------------ setup
+    def _excluded_save_params(self) -> list[str]:
+        return [
+            *super()._excluded_save_params(),
+            "_problem",
+            "_env_problem",
+            "_memory",
+            "_pool",
+            "_val_states",
+            "_eval_states",
+            "_best",
+            "_predict_warned",
+            "_search_states",
+            "_search_costates",
+            "_phase2_x",
+            "_phase2_y",
+        ]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return [
+            "policy",
+            "policy.optimizer_hamiltonian",
+            "policy.optimizer_adjoint",
+            "policy.optimizer_backward",
+        ], []
+
+    def _setup_model(self) -> None:
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        env_problem = getattr(self, "_env_problem", None)
+        if self.problem_spec is None and env_problem is None:
+            raise ValueError("NeuralPMP needs an env (or a saved model's problem spec).")
+        if env_problem is not None:
+            spec = _problem_spec(env_problem)
+            if self.problem_spec is not None:
+                self._check_compatible(self.problem_spec, spec)
+            self._problem = env_problem
+            if self.problem_spec is None:
+                self.problem_spec = spec
+        else:
+            self._problem = resolve_problem(
+                self.problem_spec["spec_id"], **self.problem_spec["config"]
+            )
+        pb = self._problem
+        n = pb.state_dim
+        if self.observation_space.shape not in ((n,), (n + 1,)):
+            raise ValueError(
+                f"observation shape {self.observation_space.shape} does not match the problem's "
+                f"state_dim={n} (expected ({n},) or ({n + 1},) with observe_time)."
+            )
+        arch = default_architecture(pb)
+        arch.update(self.policy_kwargs)
+        self.policy = self.policy_class(
+            self.observation_space, self.action_space, self.lr_schedule, state_dim=n, **arch
+        )
+        self.policy = self.policy.to(self.device).double()
+        self.policy.use_decoder_hamiltonian = "backward" in self._completed
+        self._build_optimizers()
+        self._memory: torch.Tensor | None = None
+        self._pool: torch.Tensor | None = None
+        self._best: dict[str, Any] | None = None
+        self._predict_warned = False
+        self._init_state_pools()
+
+    def _build_optimizers(self) -> None:
+        pol = self.policy
+        lr = float(self.lr_schedule(1.0))
+        lr_h = (
+            lr if self.hamiltonian_learning_rate is None else float(self.hamiltonian_learning_rate)
+        )
+        pol.optimizer_hamiltonian = torch.optim.Adam(pol.hamiltonian.parameters(), lr=lr_h)
+        pol.optimizer_adjoint = torch.optim.Adam(
+            list(pol.adjoint.parameters()) + list(pol.time_adjoint.parameters()), lr=lr
+        )
+        pol.optimizer_backward = torch.optim.Adam(
+            list(pol.encoder.parameters())
+            + list(pol.decoder.parameters())
+            + list(pol.decoder_hamiltonian.parameters()),
+            lr=lr,
+        )
+
+    def _init_state_pools(self) -> None:
+        seed = 0 if self.seed is None else int(self.seed)
+        pb = self._problem
+        self._pool = pb.sample_initial_states(
+            self.n_train_states, "train", np.random.default_rng(seed)
+        ).to(torch.float64)
+        self._val_states = pb.sample_initial_states(
+            64, "train", np.random.default_rng(seed + 7919)
+        ).to(torch.float64)
+        self._eval_states = pb.sample_initial_states(
+            self.n_eval_states, "test", np.random.default_rng(seed + 104729)
+        ).to(torch.float64)
+
+    @staticmethod
+    def _check_compatible(saved: dict[str, Any], given: dict[str, Any]) -> None:
+        if saved["spec_id"] != given["spec_id"]:
+            raise ValueError(
+                f"this model was trained on {saved['spec_id']} but the env's problem is "
+                f"{given['spec_id']}. To fix, pass an env of the same problem."
+            )
+        for key in ("horizon", "dt"):
+            a, b = saved["config"].get(key), given["config"].get(key)
+            if a is not None and b is not None and abs(float(a) - float(b)) > 1e-12:
+                raise ValueError(
+                    f"this model was trained with {key}={a} but the env has {key}={b}; a "
+                    "NeuralPMP model is tied to its (T, dt) time grid. To fix, make the env with "
+                    f"{key}={a} (gymnasium.make(id, horizon=..., dt=...)) or train a new model."
+                )
+
+    def set_env(self, env: Any, force_reset: bool = True) -> None:
+        problem = _problem_from_env(env)
+        self._check_compatible(self.problem_spec, _problem_spec(problem))
+        super().set_env(env, force_reset)
+        self._env_problem = problem
+        self._problem = problem
+
+    # ------------------------------------------------------------------ scales
+    def _solver_kwargs(self) -> dict[str, Any]:
+        return {"solver": self.solver, "method": self.solver_method}
+
+    @property
+    def _grid(self) -> torch.Tensor:
+        return torch.as_tensor(self._problem.time_grid, dtype=torch.float64)
+
+    def _fit_scales(self) -> int:
+        """Normalisation from constant-control rollouts of the pool (ours). Returns queries."""
+        from pmp_agents.envs import rollout
+
+        pb = self._problem
+        pool = self._pool
+        lo, hi = pb.control_bounds(pool)
+        n_steps = pb.num_steps
+        states = []
+        with torch.no_grad():
+            for frac in (0.0, 0.5, -0.5, 1.0, -1.0):
+                u = (frac * hi if frac >= 0 else -frac * lo).expand(pool.shape[0], -1)
+                ctrl = u[:, None, :].expand(-1, n_steps, -1).contiguous()
+                states.append(rollout(pb, pool, controls=ctrl, compute_eval=False).states)
+        qs = torch.cat(states).reshape(-1, pb.state_dim)
+        qs = qs[torch.isfinite(qs).all(1)]
+        q_shift = qs.mean(0)
+        q_scale = qs.std(0).clamp_min(1e-6)
+        grad_g = pb.terminal_cost_grad(qs).detach()
+        rms_g = grad_g.pow(2).mean(0).sqrt()
+        sub = qs[torch.randperm(qs.shape[0])[:2000]]
+        zero = torch.zeros(sub.shape[0], pb.control_dim, dtype=sub.dtype)
+        fu = pb.dynamics_jacobian_u(sub, zero).detach().abs().sum(-1).mean(0)
+        du = float((hi - lo).max()) / 2
+        dl = (pb.running_cost(sub, hi.expand_as(zero)) - pb.running_cost(sub, zero)).abs().mean()
+        relevance = torch.where(fu > 1e-12, dl / (fu * du).clamp_min(1e-12), torch.zeros_like(fu))
+        p_scale = torch.maximum(rms_g, relevance)
+        p_scale = p_scale.clamp_min(1e-3 * float(p_scale.max()) + 1e-12)
+        self.policy.set_scales(q_shift, q_scale, p_scale)
+        return int(qs.shape[0] * pb.substeps * 4)
+
+    # ------------------------------------------------------------------ losses
+    def _loss(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Batch mean of the per-sample sum over components (MSE or smooth-L1, β=1)."""
+        if pred.ndim == 1:
+            pred, target = pred[:, None], target[:, None]
+        if self.loss_type == "mse":
+            per = (pred - target).pow(2)
+        else:
+            per = F.smooth_l1_loss(pred, target, reduction="none", beta=1.0)
+        return per.sum(-1).mean()
+
+    def _check_finite(self, name: str, value: torch.Tensor, phase: str) -> None:
+        if not bool(torch.isfinite(value).all()):
+            lr = float(self.lr_schedule(1.0))
+            raise FloatingPointError(
+                f"NeuralPMP stopped: {name} is not finite (nan/inf) in phase {phase!r} at "
+                f"iteration {self._iterations.get(phase, 0)} (num_timesteps={self.num_timesteps}). "
+                "Nothing was trained on it. Hint: lower the learning rate "
+                f"(now {lr:g}) or the flow step (substeps={self.substeps}, dt="
+                f"{self._problem.dt}); for a custom problem check that f, l, g are finite on "
+                "the train states."
+            )
+
+    def _targets(self, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """Replay tuples ``[B, 3n+1+m... ]``: q, p, û, f(q,û), l(q,û), h target, ∂H/∂q."""
+        pb = self._problem
+        q, p = q.detach(), p.detach()
+        u = pb.optimal_control(q, p).detach().to(q.dtype)
+        with torch.enable_grad():
+            qq = q.clone().requires_grad_(True)
+            f = pb.dynamics(qq, u)
+            l_val = pb.running_cost(qq, u)
+            h_val = (p * f).sum(-1) + l_val
+            (h_q,) = torch.autograd.grad(h_val.sum(), qq)
+        return torch.cat(
+            [q, p, u, f.detach(), l_val.detach()[:, None], h_val.detach()[:, None], h_q], 1
+        )
+
+    def _split(self, batch: torch.Tensor) -> dict[str, torch.Tensor]:
+        n, m = self._problem.state_dim, self._problem.control_dim
+        i = 0
+        out = {}
+        for name, width in (("q", n), ("p", n), ("u", m), ("f", n), ("l", 1), ("h", 1), ("hq", n)):
+            out[name] = batch[:, i : i + width]
+            i += width
+        out["l"], out["h"] = out["l"][:, 0], out["h"][:, 0]
+        return out
+
+    def _push(self, q: torch.Tensor, p: torch.Tensor) -> int:
+        """Store the tuples of the nodes ``(q, p)`` (bounded if configured); return count."""
+        q = q.reshape(-1, self._problem.state_dim).detach()
+        p = p.reshape(-1, self._problem.state_dim).detach()
+        ok = torch.isfinite(q).all(1) & torch.isfinite(p).all(1)
+        if self.bounded_replay:
+            h = self.policy.hamiltonian
+            ok &= (((q - h.q_shift) / h.q_scale).abs() < 3.0).all(1)
+            ok &= ((p / h.p_scale).abs() < 3.0).all(1)
+        q, p = q[ok], p[ok]
+        if q.shape[0] == 0:
+            return 0
+        items = self._targets(q, p)
+        if self._memory is None:
+            self._memory = items
+        else:
+            self._memory = torch.cat([self._memory, items])[-self.buffer_size :]
+        return int(q.shape[0])
+
+    def _target_scales(self) -> dict[str, torch.Tensor]:
+        mem = self._split(self._memory)
+        if not self.normalize:
+            one = torch.ones((), dtype=torch.float64)
+            return {"h": one, "f": one, "hq": one}
+        return {
+            "h": mem["h"].std().clamp_min(1e-8),
+            "f": mem["f"].std(0).clamp_min(1e-8),
+            "hq": mem["hq"].std(0).clamp_min(1e-8),
+        }
+
+    def _hamiltonian_matching(
+        self, net: torch.nn.Module, gradient_weight: float
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(value loss, gradient loss, residual) of ``net`` on a replay batch."""
+        size = self._memory.shape[0]
+        idx = torch.randint(0, size, (min(self.hamiltonian_batch_size, size),))
+        b = self._split(self._memory[idx])
+        s = self._target_scales()
+        h_pred = net(b["q"], b["p"])
+        value = self._loss(h_pred / s["h"], b["h"] / s["h"])
+        residual = (h_pred - b["h"]).abs().mean().detach()
+        if gradient_weight > 0:
+            h_q, h_p = net.gradients(b["q"], b["p"])
+            grad = self._loss(h_p / s["f"], b["f"] / s["f"]) + self._loss(
+                h_q / s["hq"], b["hq"] / s["hq"]
+            )
+        else:
+            grad = torch.zeros((), dtype=h_pred.dtype)
+        return value, grad, residual
+
+    def _cost_along_flow(self):
+        """``c(q, p) = l(q, u*(q, p))``: the black-box running cost along a learned flow."""
+        pb = self._problem
+
+        def cost(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+            return pb.running_cost(q, pb.optimal_control(q, p).to(q.dtype))
+
+        return cost
+
+    def _predicted_cost(self, net, q0, p0, create_graph: bool):
+        """``Ĵ = ∫ l(q̂, u*(q̂, p̂)) dt + g(q̂_T)`` along the flow of ``net``: ``([B], flow)``."""
+        fl = hamiltonian_flow(
+            net,
+            q0,
+            p0,
+            self._grid,
+            create_graph=create_graph,
+            running_cost=self._cost_along_flow(),
+            substeps=self.substeps,
+            **self._solver_kwargs(),
+        )
+        total = fl.cost[:, -1] + self._problem.terminal_cost(fl.q[:, -1])
+        self._cost_queries += int(q0.shape[0]) * (self._problem.num_steps * 4 * self.substeps + 1)
+        return total, fl
+
+    # ------------------------------------------------------------------ phase 1
+    def _cost_search(self, states: torch.Tensor) -> int:
+        """Multi-start shooting: a cross-entropy search of ``p0`` that minimises the cost
+        predicted along the learned flow; the best costates become distillation targets
+        of ``P_φ`` and their flows go into the replay memory."""
+        pol = self.policy
+        h = pol.hamiltonian
+        b, n = states.shape
+        scale = h.p_scale
+        k = self.search_samples
+        with torch.no_grad():
+            current = pol.adjoint(states)
+            best_p = current.clone()
+            best_j, _ = self._predicted_cost(h, states, current, create_graph=False)
+            best_j = torch.where(torch.isfinite(best_j), best_j, torch.full_like(best_j, math.inf))
+            std = 0.5 * scale.expand(b, n)
+            for r in range(self.search_rounds):
+                noise = torch.randn(b, k, n, dtype=states.dtype)
+                cand = best_p[:, None] + std[:, None] * noise
+                if r == 0:  # half of the first round: uniform over the bounded costate box
+                    uni = (torch.rand(b, k // 2, n, dtype=states.dtype) * 2 - 1) * 3.0 * scale
+                    cand = torch.cat([cand[:, : k - k // 2], uni], 1)
+                cand = torch.maximum(torch.minimum(cand, 3.0 * scale), -3.0 * scale)
+                qq = states[:, None].expand(-1, k, -1).reshape(-1, n)
+                jj, _ = self._predicted_cost(h, qq, cand.reshape(-1, n), create_graph=False)
+                jj = torch.where(torch.isfinite(jj), jj, torch.full_like(jj, math.inf)).reshape(
+                    b, k
+                )
+                top = jj.topk(max(2, k // 8), dim=1, largest=False)
+                elite = torch.gather(cand, 1, top.indices[..., None].expand(-1, -1, n))
+                better = top.values[:, 0] < best_j
+                best_p = torch.where(better[:, None], elite[:, 0], best_p)
+                best_j = torch.where(better, top.values[:, 0], best_j)
+                std = (elite.std(1) * 0.7).clamp_min(0.01 * scale)
+            _, fl = self._predicted_cost(h, states, best_p, create_graph=False)
+        self._search_states, self._search_costates = states.clone(), best_p.clone()
+        return self._push(fl.q, fl.p)
+
+    def _forward_iteration(self) -> int:
+        pol = self.policy
+        pb = self._problem
+        grid = self._grid
+        it = self._iterations["forward"]
+        h, adj = pol.hamiltonian, pol.adjoint
+        idx = torch.randint(0, self._pool.shape[0], (self.batch_size,))
+        q0 = self._pool[idx]
+        queries = 0
+        logs: dict[str, float] = {}
+        in_warmup = it < self.warmup_iterations
+
+        if (
+            self.cost_search
+            and not in_warmup
+            and ((it - self.warmup_iterations) % self.search_interval == 0)
+        ):
+            sub = self._pool[torch.randperm(self._pool.shape[0])[: self.search_states]]
+            queries += self._cost_search(sub)
+
+        # data flow (exploration around P_φ and the searched costates) -> replay memory
+        if self.exploration_noise > 0:
+            with torch.no_grad():
+                if not in_warmup and getattr(self, "_search_states", None) is not None:
+                    q0e = torch.cat([q0, self._search_states])[: 2 * self.batch_size]
+                    p_base = torch.cat([adj(q0), self._search_costates])[: 2 * self.batch_size]
+                    noise = 0.3 * self.exploration_noise
+                else:
+                    q0e, p_base, noise = q0, adj(q0), self.exploration_noise
+                p0 = p_base + noise * h.p_scale * torch.randn_like(q0e)
+                fl = hamiltonian_flow(
+                    h,
+                    q0e,
+                    p0,
+                    grid,
+                    create_graph=False,
+                    substeps=self.substeps,
+                    **self._solver_kwargs(),
+                )
+            queries += self._push(fl.q, fl.p)
+
+        # P_φ step (through the flow of the frozen h_θ unless joint)
+        if not in_warmup:
+            for prm in h.parameters():
+                prm.requires_grad_(self.joint)
+            terms: dict[str, torch.Tensor] = {}
+            p0 = adj(q0)
+            if self.cost_weight > 0:
+                jpred, fl = self._predicted_cost(h, q0, p0, create_graph=True)
+                terms["predicted_cost"] = jpred.mean()
+            else:
+                fl = hamiltonian_flow(
+                    h,
+                    q0,
+                    p0,
+                    grid,
+                    create_graph=self.alpha2 > 0 or self.joint,
+                    substeps=self.substeps,
+                    **self._solver_kwargs(),
+                )
+            q_nodes, p_nodes = fl.q, fl.p
+            self._check_finite(
+                "the learned flow (q̂, p̂)", torch.cat([q_nodes, p_nodes], -1), "forward"
+            )
+            q_t, p_t = q_nodes[:, -1], p_nodes[:, -1]
+            terms["adjoint_prior"] = self._loss(p0, pb.terminal_cost_grad(q0).detach())
+            terms["terminal"] = self._loss(p_t, pb.terminal_cost_grad(q_t))
+            if self.cost_search and getattr(self, "_search_states", None) is not None:
+                scale = h.p_scale
+                terms["distill"] = self._loss(
+                    adj(self._search_states) / scale, self._search_costates / scale
+                )
+            # the time-conditioned adjoint net P(q, t): distilled from the flow nodes
+            tq = q_nodes.detach().reshape(-1, pb.state_dim)
+            tp = p_nodes.detach().reshape(-1, pb.state_dim)
+            t_frac = (grid / float(pb.horizon)).repeat(q_nodes.shape[0])
+            terms["time_adjoint"] = self._loss(
+                pol.time_adjoint(tq, t_frac) / h.p_scale, tp / h.p_scale
+            )
+            loss_p = (
+                self.alpha1 * terms["adjoint_prior"]
+                + self.alpha2 * terms["terminal"]
+                + self.cost_weight * terms.get("predicted_cost", 0.0)
+                + terms.get("distill", 0.0)
+                + terms["time_adjoint"]
+            )
+            if self.joint and self._memory is not None:
+                value, grad, residual = self._hamiltonian_matching(h, self.gradient_matching)
+                loss_p = loss_p + self.beta1 * value + self.gradient_matching * grad
+            self._check_finite("the phase-1 adjoint loss", loss_p, "forward")
+            pol.optimizer_adjoint.zero_grad()
+            if self.joint:
+                pol.optimizer_hamiltonian.zero_grad()
+            if loss_p.requires_grad:
+                loss_p.backward()
+            pol.optimizer_adjoint.step()
+            if self.joint:
+                pol.optimizer_hamiltonian.step()
+            for prm in h.parameters():
+                prm.requires_grad_(True)
+            for name, value in terms.items():
+                logs[f"train/loss_{name}"] = float(value.detach())
+            queries += self._push(q_nodes, p_nodes)
+
+        # h_θ steps on the replay memory
+        if self._memory is not None and not self.joint:
+            for _ in range(self.gradient_steps):
+                value, grad, residual = self._hamiltonian_matching(h, self.gradient_matching)
+                loss_h = self.beta1 * value + self.gradient_matching * grad
+                self._check_finite("the Hamiltonian-matching loss (β1 term)", loss_h, "forward")
+                pol.optimizer_hamiltonian.zero_grad()
+                loss_h.backward()
+                pol.optimizer_hamiltonian.step()
+            logs["train/loss_hamiltonian"] = float(value.detach())
+            logs["train/loss_gradient_matching"] = float(grad.detach())
+            logs["train/hamiltonian_residual"] = float(residual)
+        for key, value in logs.items():
+            self.logger.record_mean(key, value)
+        return queries
+
+    # ------------------------------------------------------------------ phase 2
+    def _prepare_backward(self) -> None:
+        pol = self.policy
+        if self.init_decoder_from_phase1 and self._iterations["backward"] == 0:
+            pol.decoder_hamiltonian.load_state_dict(pol.hamiltonian.state_dict())
+        with torch.no_grad():
+            p0 = pol.adjoint(self._pool)
+            fl = hamiltonian_flow(
+                pol.hamiltonian,
+                self._pool,
+                p0,
+                self._grid,
+                create_graph=False,
+                substeps=self.substeps,
+                **self._solver_kwargs(),
+            )
+        self._phase2_x = torch.cat([self._pool, p0], 1)
+        self._phase2_y = torch.cat([fl.q[:, -1], fl.p[:, -1]], 1)
+        if self.backward_hamiltonian_matching > 0 and self._memory is None:
+            self._push(fl.q, fl.p)
+
+    def _backward_iteration(self) -> int:
+        pol = self.policy
+        n = self._problem.state_dim
+        idx = torch.randint(0, self._pool.shape[0], (self.batch_size,))
+        x, y = self._phase2_x[idx], self._phase2_y[idx]
+        h = pol.hamiltonian
+        scale = (
+            torch.cat([h.q_scale, h.p_scale])
+            if self.normalize
+            else torch.ones(2 * n, dtype=x.dtype)
+        )
+        mu, logvar = pol.encoder(y[:, :n], y[:, n:])
+        z = mu + torch.exp(0.5 * logvar) * torch.randn_like(mu)
+        q_hat_t, p_hat_t = pol.decoder(z)
+        back = hamiltonian_flow(
+            pol.decoder_hamiltonian,
+            q_hat_t,
+            p_hat_t,
+            self._grid.flip(0),
+            create_graph=True,
+            substeps=self.substeps,
+            **self._solver_kwargs(),
+        )
+        x_hat = torch.cat([back.q[:, -1], back.p[:, -1]], 1)
+        y_hat = torch.cat([q_hat_t, p_hat_t], 1)
+        terms = {
+            "recon_start": self._loss(x_hat / scale, x / scale),
+            "recon_end": self._loss(y_hat / scale, y / scale),
+            "kl": (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean(),
+        }
+        loss = terms["recon_start"] + terms["recon_end"] + self.beta2 * terms["kl"]
+        if self.backward_hamiltonian_matching > 0 and self._memory is not None:
+            value, grad, residual = self._hamiltonian_matching(
+                pol.decoder_hamiltonian, self.gradient_matching
+            )
+            terms["decoder_hamiltonian"] = value + grad
+            loss = loss + self.backward_hamiltonian_matching * terms["decoder_hamiltonian"]
+            self.logger.record_mean("train/hamiltonian_residual", float(residual))
+        self._check_finite("the phase-2 (VAE) loss", loss, "backward")
+        pol.optimizer_backward.zero_grad()
+        loss.backward()
+        pol.optimizer_backward.step()
+        for name, value in terms.items():
+            self.logger.record_mean(f"train/loss_{name}", float(value))
+        return int(x.shape[0])
+
+    # ------------------------------------------------------------------ evaluation
+    def _true_cost(self, states: torch.Tensor) -> torch.Tensor:
+        from pmp_agents.evaluation import rollout_model
+
+        res = rollout_model(self, self._problem, states, observe_time=self.observe_time)
+        return res.total_cost
+
+    def _evaluate(self, phase: str) -> float:
+        """Record the ``eval/`` scalars; return the true-dynamics J on the val batch."""
+        with torch.no_grad():
+            j_test = self._true_cost(self._eval_states)
+            q_hat, _ = self.learned_flow(self._eval_states)
+            lf = self._problem.eval_cost(q_hat[:, -1])
+            rollout_eval = None
+        del rollout_eval
+        self.logger.record("eval/true_dynamics_eval_cost", float(j_test.mean()))
+        self.logger.record("eval/learned_flow_eval_cost", float(lf.mean()))
+        if not (self.keep_best and phase == "forward"):
+            return float(j_test.mean())
+        j_val = float(self._true_cost(self._val_states).mean())
+        self.logger.record("eval/validation_cost", j_val)
+        if math.isfinite(j_val) and (self._best is None or j_val < self._best["cost"]):
+            self._best = {"cost": j_val, "state": copy.deepcopy(self.policy.state_dict())}
+        return j_val
+
+    # ------------------------------------------------------------------ learn
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        cb = super()._init_callback(callback, progress_bar=False)
+        if progress_bar:
+            cb = CallbackList([cb, _TimestepProgressBar()])
+            cb.init_callback(self)
+        return cb
+
+    def _estimate_iteration_timesteps(self, phase: str) -> int:
+        if phase == "backward":
+            return self.batch_size
+        return self.batch_size * (self._problem.num_steps + 1) * 2
+
+    def learn(
+        self: SelfNeuralPMP,
+        total_timesteps: int | None = None,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "NeuralPMP",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+        phase: str = "both",
+    ) -> SelfNeuralPMP:
+        """Train.
+
+        :param total_timesteps: black-box queries to spend (None: the preset's iteration
+            counts, ``forward_iterations`` then ``backward_iterations``). With
+            ``phase="both"`` phase 1 runs until ``(1 − backward_budget_fraction)`` of the
+            budget is spent, phase 2 on the rest.
+        :param callback: SB3 callback(s); ``on_step`` runs once per iteration.
+        :param log_interval: iterations between logger dumps.
+        :param tb_log_name: TensorBoard run name.
+        :param reset_num_timesteps: reset the timestep counter (False: continue).
+        :param progress_bar: show SB3's progress bar (tqdm + rich).
+        :param phase: ``"forward"`` (phase 1), ``"backward"`` (phase 2, needs phase 1) or
+            ``"both"``.
+        """
+        if phase not in _PHASES:
+            raise ValueError(f"unknown phase {phase!r}; valid phases: {', '.join(_PHASES)}.")
+        if phase == "backward" and "forward" not in self._completed:
+            raise RuntimeError(
+                "phase='backward' needs a model that completed phase 1 ('forward'); run "
+                "learn(phase='forward') first or use phase='both'."
+            )
+        if total_timesteps is not None and (
+            int(total_timesteps) != total_timesteps or total_timesteps < 1
+        ):
+            raise ValueError(
+                f"total_timesteps must be a positive integer or None; received {total_timesteps!r}."
+            )
+        if self.env is None:
+            raise RuntimeError(
+                "this model has no env (loaded without one); pass env= to NeuralPMP.load or "
+                "call model.set_env(env) before learn()."
+            )
+        phases = ["forward", "backward"] if phase == "both" else [phase]
+        if total_timesteps is None:
+            iters = {"forward": self.forward_iterations, "backward": self.backward_iterations}
+            budget = {p: None for p in phases}
+            estimate = sum(iters[p] * self._estimate_iteration_timesteps(p) for p in phases)
+        else:
+            iters = {p: None for p in phases}
+            if phase == "both":
+                back = int(round(total_timesteps * self.backward_budget_fraction))
+                budget = {"forward": total_timesteps - back, "backward": back}
+            else:
+                budget = {phase: int(total_timesteps)}
+            estimate = int(total_timesteps)
+        total, callback = self._setup_learn(
+            estimate, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        callback.on_training_start(locals(), globals())
+        start_steps = self.num_timesteps
+        stop = False
+        for ph in phases:
+            if stop:
+                break
+            stop = self._run_phase(ph, iters[ph], budget[ph], callback, log_interval)
+            del start_steps
+            start_steps = self.num_timesteps
+        callback.on_training_end()
+        return self
+
+    def _run_phase(self, ph, n_iters, budget, callback, log_interval) -> bool:
+        pol = self.policy
+        t_start = time.time()
+        steps_at_start = self.num_timesteps
+        if ph == "forward":
+            if self._iterations["forward"] == 0 and self.normalize:
+                self._fit_scales()
+            pol.use_decoder_hamiltonian = False
+            if self._memory is None and not (self.cost_weight > 0 or self.cost_search):
+                pass
+        else:
+            self._prepare_backward()
+            pol.use_decoder_hamiltonian = True
+        done = 0
+        stopped = False
+        while True:
+            if n_iters is not None and done >= n_iters:
+                break
+            if budget is not None and self.num_timesteps - steps_at_start >= budget:
+                break
+            if ph == "forward":
+                count = self._forward_iteration()
+            else:
+                count = self._backward_iteration()
+            self._iterations[ph] += 1
+            done += 1
+            self.num_timesteps += max(1, count)
+            self._n_updates += 1
+            if self._iterations[ph] % self.eval_interval == 0:
+                self._evaluate(ph)
+            callback.update_locals(locals())
+            if not callback.on_step():
+                stopped = True
+            if log_interval is not None and done % log_interval == 0:
+                self._dump(ph, t_start, steps_at_start)
+            if stopped:
+                break
+        if ph == "forward" and self.keep_best:
+            self._evaluate(ph)
+            if self._best is not None:
+                self.policy.load_state_dict(self._best["state"])
+            self._best = None
+        if ph not in self._completed and not stopped:
+            self._completed.append(ph)
+        elif ph not in self._completed and stopped and done > 0:
+            self._completed.append(ph)
+        pol.use_decoder_hamiltonian = "backward" in self._completed
+        self._dump(ph, t_start, steps_at_start)
+        return stopped
+
+    def _dump(self, ph: str, t_start: float, steps_at_start: int) -> None:
+        elapsed = max(time.time() - t_start, 1e-9)
+        self.logger.record("time/phase", ph, exclude="tensorboard")
+        self.logger.record("time/iterations", self._iterations[ph])
+        self.logger.record("time/fps", int((self.num_timesteps - steps_at_start) / elapsed))
+        self.logger.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.record("time/cost_queries", self._cost_queries)
+        self.logger.dump(step=self.num_timesteps)
+
+    # ------------------------------------------------------------------ acting
+    def learned_flow(self, q0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The acting Hamiltonian's flow from ``(q0, P_φ(q0))`` on the env's time grid.
+
+        :param q0: initial states ``[B, n]``.
+        :return: ``(q̂ [B, N+1, n], p̂ [B, N+1, n])`` (float64, no graph); the paper's
+            learned-flow metric is ``problem.eval_cost`` of ``q̂``.
+        """
+        q0 = torch.as_tensor(q0, dtype=torch.float64)
+        if q0.ndim != 2 or q0.shape[1] != self._problem.state_dim:
+            raise ValueError(
+                f"q0 must have shape [B, {self._problem.state_dim}]; received {tuple(q0.shape)}."
+            )
+        with torch.no_grad():
+            p0 = self.policy.adjoint(q0)
+            fl = hamiltonian_flow(
+                self.policy.acting_hamiltonian,
+                q0,
+                p0,
+                self._grid,
+                create_graph=False,
+                substeps=self.substeps,
+                **self._solver_kwargs(),
+            )
+        return fl.q, fl.p
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Controls for a batch of observations (SPEC "Acting protocol").
+
+        :param observation: ``[n_envs, n]`` or ``[n]`` (``[.., n + 1]`` with ``t/T``
+            appended when the env observes time; ``t`` is then read from it).
+        :param state: ``[n_envs, 1 + 2n]`` rows ``(k, q̂, p̂)`` returned by the previous
+            call; None starts an episode (k = 0).
+        :param episode_start: ``[n_envs]`` bool; True resets that row to k = 0.
+        :param deterministic: False after phase 2 samples the VAE latent for the initial
+            costate (see :meth:`HamiltonianPolicy.initial_costate`); before phase 2 it
+            changes nothing.
+        :return: ``(actions [n_envs, m] float32, state [n_envs, 1 + 2n])`` (``[m]``
+            actions for a single ``[n]`` observation).
+        """
+        pb = self._problem
+        n = pb.state_dim
+        obs = np.asarray(observation, dtype=np.float64)
+        single = obs.ndim == 1
+        if single:
+            obs = obs[None]
+        if obs.ndim != 2 or obs.shape[1] not in (n, n + 1):
+            raise ValueError(
+                f"observation must have shape [n_envs, {n}] or [n_envs, {n + 1}] (with t/T); "
+                f"received {np.shape(observation)}."
+            )
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("observation contains nan/inf.")
+        b = obs.shape[0]
+        n_steps = pb.num_steps
+        if state is None:
+            st = np.zeros((b, 1 + 2 * n))
+            start = np.ones(b, dtype=bool)
+        else:
+            st = np.asarray(state, dtype=np.float64)
+            if st.shape != (b, 1 + 2 * n):
+                raise ValueError(
+                    f"state must have shape [{b}, {1 + 2 * n}] (rows k, q̂, p̂ as returned by "
+                    f"predict); received {st.shape}. Pass state=None to start episodes."
+                )
+            start = np.zeros(b, dtype=bool)
+        if episode_start is not None:
+            start |= np.asarray(episode_start, dtype=bool).reshape(-1)[:b]
+        k = np.where(start, 0, np.rint(st[:, 0])).astype(np.int64)
+        if obs.shape[1] == n + 1:
+            k = np.rint(obs[:, n] * n_steps).astype(np.int64)
+            start |= k == 0
+        if np.any(k >= n_steps) or np.any(k < 0):
+            raise ValueError(
+                f"control index k={k.tolist()} is outside 0..{n_steps - 1}: the episode of "
+                f"N={n_steps} steps has ended. Pass episode_start=True (or state=None) for a new "
+                "episode."
+            )
+        if state is None and episode_start is None and not single:
+            self._predict_calls_without_state = getattr(self, "_predict_calls_without_state", 0) + 1
+            if self._predict_calls_without_state == 2 and not getattr(
+                self, "_predict_warned", False
+            ):
+                warnings.warn(
+                    "NeuralPMP.predict was called twice with state=None: every call restarts the "
+                    "episode at k=0. Pass the returned state back (and episode_start) to act "
+                    "along an episode.",
+                    stacklevel=2,
+                )
+                self._predict_warned = True
+        q_obs = torch.as_tensor(obs[:, :n], dtype=torch.float64)
+        u, q_next, p_next = self.policy.control_step(
+            pb,
+            q_obs,
+            torch.as_tensor(k),
+            torch.as_tensor(st[:, 1 : 1 + n]),
+            torch.as_tensor(st[:, 1 + n :]),
+            torch.as_tensor(start),
+            self.control_mode,
+            deterministic=deterministic,
+            solver={**self._solver_kwargs(), "substeps": 1},
+        )
+        new_state = np.concatenate(
+            [(k + 1)[:, None].astype(np.float64), q_next.numpy(), p_next.numpy()], 1
+        )
+        actions = u.numpy().astype(np.float32)
+        if not np.all(np.isfinite(actions)):
+            raise FloatingPointError(
+                "NeuralPMP.predict produced non-finite controls (the learned flow diverged); "
+                "retrain with a lower learning rate or try control_mode='adjoint_feedback'."
+            )
+        if single:
+            actions = actions[0]
+        return actions, new_state
+
+    # ------------------------------------------------------------------ save / load
+    @classmethod
+    def load(
+        cls: type[SelfNeuralPMP],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: Any = None,
+        device: torch.device | str = "cpu",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfNeuralPMP:
+        """Load a model saved with :meth:`save` (SB3 zip); ``env`` is optional for predict.
+
+        :raises ValueError: for a file that is not a NeuralPMP zip (corrupted, or saved by
+            another algorithm), or an env with another problem or ``(T, dt)``.
+        """
+        _validate_zip(path)
+        if isinstance(path, io.BufferedIOBase):
+            path.seek(0)
+        if env is not None and not isinstance(env, VecEnv):
+            if isinstance(env, str):
+                env = gym.make(env)
+        model = super().load(
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+        return model
+
+
+def _validate_zip(path: Any) -> None:
+    where = path if isinstance(path, (str, pathlib.Path)) else "<buffer>"
+    if isinstance(path, (str, pathlib.Path)):
+        p = pathlib.Path(path)
+        if not p.exists() and p.with_suffix(".zip").exists():
+            p = p.with_suffix(".zip")
+        if not p.exists():
+            raise FileNotFoundError(f"no model file at {where!s}.")
+        source: Any = p
+    else:
+        source = path
+    try:
+        with zipfile.ZipFile(source) as archive:
+            names = archive.namelist()
+            if "data" not in names:
+                raise ValueError(
+                    f"{where!s} is a zip but not an SB3 model (no 'data' entry; entries: "
+                    f"{names[:5]})."
+                )
+            data = json.loads(archive.read("data").decode("utf-8"))
+    except zipfile.BadZipFile as err:
+        raise ValueError(
+            f"{where!s} is not a valid zip file (corrupted or not a saved model): {err}. To fix, "
+            "pass a file written by NeuralPMP.save."
+        ) from err
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{where!s}: the model's 'data' entry is corrupted ({err}).") from err
+    finally:
+        if isinstance(path, io.BufferedIOBase):
+            path.seek(0)
+    if data.get(_FORMAT_KEY) is None or data.get("algorithm_name") != "NeuralPMP":
+        policy = data.get("policy_class", {})
+        name = policy.get("__module__", "?") if isinstance(policy, dict) else "?"
+        raise ValueError(
+            f"{where!s} was not saved by NeuralPMP (its policy comes from {name}); load it with "
+            "the algorithm that saved it."
+        )
