@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from pmp_agents.envs import ControlProblem, Rollout, rollout
 
 __all__ = ["ORACLE_SETTINGS", "OracleResult", "solve_oracle", "initial_controls"]

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from pmp_agents.envs import ControlProblem
 
 __all__ = ["ZeroControlPolicy", "RandomControlPolicy", "OpenLoopPolicy"]

@@ -37,11 +37,12 @@ from typing import Any
 
 import torch
 import yaml
-from pmp_agents.envs import ENV_IDS, get_problem, make
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv
+
+from pmp_agents.envs import ENV_IDS, get_problem, make
 
 __all__ = [
     "ALGOS",
@@ -85,10 +86,12 @@ def _read_yaml(algo: str) -> dict[str, Any]:
 
 
 def _kwargs_match(entry_kwargs: dict[str, Any], env_kwargs: dict[str, Any]) -> bool:
-    for key, val in entry_kwargs.items():
-        if key not in env_kwargs:
-            return False
-        other = env_kwargs[key]
+    """True if the two share at least one key and agree on every shared key."""
+    common = set(entry_kwargs) & set(env_kwargs)
+    if not common:
+        return False
+    for key in common:
+        val, other = entry_kwargs[key], env_kwargs[key]
         if isinstance(val, (int, float)) and isinstance(other, (int, float)):
             if not math.isclose(float(val), float(other), rel_tol=1e-9):
                 return False
@@ -130,9 +133,8 @@ def load_hyperparams(
             if split_variant(cand)[0] == base and _kwargs_match(
                 dict(entry.get("env_kwargs") or {}), dict(env_kwargs)
             ):
-                if entry.get("env_kwargs"):
-                    key = cand
-                    break
+                key = cand
+                break
     if key not in table:
         raise ValueError(
             f"no {name.upper()} hyperparameters for {env_id!r} in {name}.yml; entries: "

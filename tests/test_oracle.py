@@ -1,0 +1,141 @@
+"""The trajectory-optimisation oracle: Riccati optimum, ≤ zero control, env.step replay."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pmp_agents.baselines.oracle import OracleResult, initial_controls, solve_oracle
+from pmp_agents.envs import LQRUnevenProblem, get_problem, make, rollout
+
+
+def _states(problem, n, seed=0):
+    return problem.sample_initial_states(n, "test", np.random.default_rng(seed))
+
+
+def _zero_cost(problem, q0):
+    zeros = torch.zeros(q0.shape[0], problem.num_steps, problem.control_dim, dtype=q0.dtype)
+    with torch.no_grad():
+        return rollout(problem, q0, controls=zeros).total_cost
+
+
+@pytest.mark.parametrize("r", [0.1, 1.0])
+def test_lqr_reaches_riccati_optimum(r):
+    problem = LQRUnevenProblem(r=r)
+    q0 = _states(problem, 64)
+    res = solve_oracle(problem, q0)
+    sol = problem.riccati()
+    expected = sol.cost(q0[:, 0].numpy())
+    np.testing.assert_allclose(res.total_cost.numpy(), expected, rtol=1e-7, atol=1e-12)
+    _, u_star, _ = sol.trajectory(q0[:, 0].numpy())
+    np.testing.assert_allclose(res.controls[..., 0].numpy(), u_star, atol=1e-5)
+    assert all(res.report["converged"])
+
+
+def test_lqr_r0_reaches_riccati_cost():
+    # r = s = 0: the last control has no effect (Riccati gain 0/0), so compare costs only
+    problem = LQRUnevenProblem(r=0.0, s=0.0)
+    q0 = _states(problem, 64, seed=1)
+    res = solve_oracle(problem, q0)
+    expected = problem.riccati().cost(q0[:, 0].numpy())
+    np.testing.assert_allclose(res.total_cost.numpy(), expected, rtol=1e-7, atol=1e-12)
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-cont", "CartPole-cont", "MountainCar-cont"])
+def test_oracle_beats_zero_control_per_state(env_id):
+    problem = get_problem(env_id)
+    q0 = _states(problem, 16)
+    res = solve_oracle(problem, q0, max_iters=12)
+    zero = _zero_cost(problem, q0)
+    assert torch.all(res.total_cost <= zero + 1e-12)
+    if env_id != "MountainCar-cont":  # at T=1 MountainCar can barely do better than zero
+        assert float(res.total_cost.mean()) < 0.9 * float(zero.mean())
+
+
+def test_result_fields_and_box():
+    problem = get_problem("Pendulum-cont")
+    q0 = _states(problem, 4)
+    res = solve_oracle(problem, q0, restarts=["zero", "random"], max_iters=8, seed=3)
+    assert isinstance(res, OracleResult)
+    assert res.controls.shape == (4, problem.num_steps, 1)
+    assert res.controls.dtype == torch.float64
+    assert torch.all(res.controls.abs() <= 2.0)
+    torch.testing.assert_close(res.rollout.total_cost, res.total_cost)
+    rep = res.report
+    assert rep["restarts"] == ["zero", "random"]
+    assert np.array(rep["restart_costs"]).shape == (2, 4)
+    best = np.array(rep["restart_costs"]).min(0)
+    np.testing.assert_allclose(res.total_cost.numpy(), best, rtol=1e-12)
+    assert len(rep["converged"]) == 4 and rep["wall_s"] > 0
+    # same seed, same answer
+    again = solve_oracle(problem, q0, restarts=["zero", "random"], max_iters=8, seed=3)
+    torch.testing.assert_close(again.controls, res.controls, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-cont", "CartPole-cont"])
+def test_controls_replayed_through_env_step(env_id):
+    problem = get_problem(env_id)
+    q0 = _states(problem, 3)
+    res = solve_oracle(problem, q0, max_iters=8)
+    env = make(env_id)
+    for b in range(q0.shape[0]):
+        env.reset(options={"state": q0[b].numpy()})
+        total, terminated = 0.0, False
+        for k in range(problem.num_steps):
+            _, reward, terminated, truncated, _ = env.step(res.controls[b, k].numpy())
+            total -= reward
+            assert not truncated
+        assert terminated
+        np.testing.assert_allclose(total, float(res.total_cost[b]), rtol=1e-6)
+
+
+def test_init_is_used_as_extra_restart():
+    problem = LQRUnevenProblem(r=0.1)
+    q0 = _states(problem, 8)
+    _, u_star, _ = problem.riccati().trajectory(q0[:, 0].numpy())
+    init = torch.as_tensor(u_star)[..., None]
+    res = solve_oracle(problem, q0, restarts=["const+"], max_iters=1, init=init)
+    assert res.report["restarts"] == ["const+", "init[0]"]
+    expected = problem.riccati().cost(q0[:, 0].numpy())
+    np.testing.assert_allclose(res.total_cost.numpy(), expected, rtol=1e-6)
+
+
+def test_bad_inputs_explain_themselves():
+    problem = get_problem("Pendulum-cont")
+    with pytest.raises(ValueError, match=r"shape \[B, 2\]"):
+        solve_oracle(problem, torch.zeros(3))
+    with pytest.raises(ValueError, match="unknown initial guess"):
+        solve_oracle(problem, torch.zeros(2, 2), restarts=["nope"])
+    with pytest.raises(ValueError, match="init must have shape"):
+        solve_oracle(problem, torch.zeros(2, 2), init=torch.zeros(2, 3, 1))
+    with pytest.raises(TypeError, match="ControlProblem"):
+        solve_oracle("Pendulum-cont", torch.zeros(2, 2))
+
+
+def test_initial_guesses_stay_inside_box():
+    problem = get_problem("MountainCar-cont", horizon=20.0, dt=1.0, substeps=2)
+    q0 = _states(problem, 4)
+    rng = np.random.default_rng(0)
+    for name in [
+        "zero",
+        "const+",
+        "const-",
+        "random",
+        "switch-0.3",
+        "pump-feedback",
+        "energy-capture",
+    ]:
+        u = initial_controls(problem, q0, name, rng)
+        assert u.shape == (4, 20, 1)
+        assert torch.all(u.abs() < 1.0)
+
+
+@pytest.mark.slow
+def test_mountaincar_long_horizon_beats_its_initial_guesses():
+    problem = get_problem("MountainCar-cont", horizon=200.0, dt=1.0, substeps=2)
+    q0 = _states(problem, 8)
+    res = solve_oracle(problem, q0, max_iters=60)
+    zero = _zero_cost(problem, q0)
+    assert torch.all(res.total_cost <= zero)
+    assert float(res.total_cost.mean()) < 0.1 * float(zero.mean())
