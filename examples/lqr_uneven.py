@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from pmp_agents.envs import LQRUnevenProblem
 
 from pmp_agents import DiscretePMP
+from pmp_agents.envs import LQRUnevenProblem
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:

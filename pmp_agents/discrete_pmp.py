@@ -165,7 +165,10 @@ def euler_rollout(problem: ControlProblem, q0: th.Tensor, controls: th.Tensor) -
 
 
 def discrete_adjoint(
-    problem: ControlProblem, traj: EulerTrajectory, create_graph: bool = True
+    problem: ControlProblem,
+    traj: EulerTrajectory,
+    create_graph: bool = True,
+    detach_costates: bool = False,
 ) -> tuple[th.Tensor, th.Tensor]:
     """Costates and control gradients of the Hamiltonian along an Euler trajectory.
 
@@ -178,6 +181,8 @@ def discrete_adjoint(
     :param create_graph: keep the graph through the adjoint (needed to train on the PMP loss:
         its gradient w.r.t. the controls flows through ``p_{k+1}(q(u))``); False returns
         detached tensors.
+    :param detach_costates: ablation: treat each ``p_{k+1}`` as a constant in the graph
+        (stop-gradient), so ``H_u`` is differentiated only through ``(q_k, u_k)`` locally.
     :return: ``(p [B, N+1, n], H_u [B, N, m])`` with ``H_u[:, k] = ∂H_k/∂u`` (so
         ``∂J/∂u_k = Δ_{k+1} H_u[:, k]``).
     """
@@ -192,7 +197,7 @@ def discrete_adjoint(
         h_q, h_u = th.autograd.grad(
             (traj.l[k], traj.f[k]),
             (q_k, u_k),
-            grad_outputs=(ones, p),
+            grad_outputs=(ones, p.detach() if detach_costates else p),
             create_graph=create_graph,
             retain_graph=True,
             allow_unused=True,
@@ -336,7 +341,12 @@ class DiscretePMP(BaseAlgorithm):
     ``½q² + p·u`` has ``H_u = p_{k+1}`` independent of ``u_k``, so with ``p`` treated as a
     constant the loss would have zero gradient; all training signal comes through
     ``p(q(θ))``. The loss vanishes iff ``∂J/∂u_k = Δ_{k+1} H_u = 0`` for every k, i.e. at
-    the stationary points of ``J``.
+    the stationary points of ``J``. ``differentiate_costates=False`` is the ablation that
+    treats ``p`` as computed (stop-gradient on ``p_{k+1}``, differentiate through ``u_k`` and
+    ``q_k`` only). Measured on LQR-uneven (paper settings, seed 0, 2000 test states): full
+    backprop reaches a cost gap to Riccati of 0.055 % (r = 0) and 0.039 % (r = 0.1); the
+    ablation 0.027 % at r = 0.1 (there ``|r u_k + p_{k+1}|`` is a preconditioned gradient on
+    ``J``) but has an exactly zero gradient at r = 0 and stays at the untrained +657 %.
 
     **Acting.** ``predict`` returns ``u_k`` of the plan ``F_θ(q0)``. The recurrent ``state``
     ``[n_envs, 1 + n]`` holds ``(k, q0)``; ``state=None`` or ``episode_start=True`` starts a
@@ -355,9 +365,12 @@ class DiscretePMP(BaseAlgorithm):
     :param batch_size: initial states per iteration (paper: 1600), drawn fresh every iteration.
     :param gradient_steps: Adam steps per iteration on that batch (the paper does not say;
         default 10: measured on LQR-uneven, one step per iteration, i.e. 100 Adam steps in
-        all, ends at a 6-16 % cost gap to Riccati, ten steps at < 0.1 %).
+        all, ends at a 7-18 % cost gap to Riccati, ten steps at < 0.1 %).
     :param n_iterations: iterations run by ``learn(total_timesteps=None)`` (paper: 100).
     :param loss: ``"pmp"`` (paper: ``Σ_k ‖∂H_k/∂u‖``) or ``"cost"`` (minimise ``J``).
+    :param differentiate_costates: backpropagate the PMP loss through the costates
+        ``p_{k+1}(q(θ))`` (default; required when ``H_u`` does not contain ``u``, as at r = 0);
+        False treats them as constants (ablation).
     :param n_eval_states: size of the fixed ``"test"``-split batch for ``eval/cost``.
     :param eval_seed: seed of that batch.
     :param env_kwargs: kwargs for an env id (``DiscretePMP("LQR-uneven", env_kwargs={"r": .1})``).
@@ -393,6 +406,7 @@ class DiscretePMP(BaseAlgorithm):
         gradient_steps: int = 10,
         n_iterations: int = PAPER_ITERATIONS,
         loss: str = "pmp",
+        differentiate_costates: bool = True,
         n_eval_states: int = 500,
         eval_seed: int = 0,
         env_kwargs: dict[str, Any] | None = None,
@@ -424,6 +438,7 @@ class DiscretePMP(BaseAlgorithm):
         self.gradient_steps = int(gradient_steps)
         self.n_iterations = int(n_iterations)
         self.loss = loss
+        self.differentiate_costates = bool(differentiate_costates)
         self.n_eval_states = int(n_eval_states)
         self.eval_seed = int(eval_seed)
         self.problem_spec: tuple[str, dict[str, Any]] | None = None
@@ -553,7 +568,12 @@ class DiscretePMP(BaseAlgorithm):
         controls = self.policy(q0.to(self.device)).to(th.float64).cpu()
         traj = euler_rollout(self.problem, q0, controls)
         need_graph = train and self.loss == "pmp"
-        _, h_u = discrete_adjoint(self.problem, traj, create_graph=need_graph)
+        _, h_u = discrete_adjoint(
+            self.problem,
+            traj,
+            create_graph=need_graph,
+            detach_costates=not self.differentiate_costates,
+        )
         loss_pmp = pmp_loss(h_u)
         cost = traj.total_cost.mean()
         return {

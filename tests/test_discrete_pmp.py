@@ -6,7 +6,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from pmp_agents.envs import ControlEnv, LQRUnevenProblem, PendulumProblem
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
@@ -16,6 +15,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 import pmp_agents
 from pmp_agents import DiscretePMP
 from pmp_agents.discrete_pmp import discrete_adjoint, euler_rollout, pmp_loss
+from pmp_agents.envs import ControlEnv, LQRUnevenProblem, PendulumProblem
 from pmp_agents.evaluation import rollout_model
 
 torch.set_num_threads(1)
@@ -103,6 +103,14 @@ def test_pmp_loss_gradient_flows_through_the_adjoint():
     torch.testing.assert_close(grad, fd, rtol=1e-6, atol=1e-7)
     assert grad[:, :3].abs().min() > 0  # u_0..u_2 get a gradient; u_3 has no effect
     assert grad[:, 3].abs().max() == 0
+
+
+def test_detached_costates_give_no_training_signal_at_r0():
+    """The ablation that treats p as a constant cannot train the paper's r = 0 case."""
+    detached = DiscretePMP(LQRUnevenProblem(r=0.0), differentiate_costates=False, batch_size=16)
+    full = DiscretePMP(LQRUnevenProblem(r=0.0), batch_size=16)
+    assert detached.learn(1).training_history[-1]["grad_norm"] == 0.0
+    assert full.learn(1).training_history[-1]["grad_norm"] > 0.0
 
 
 def test_rollout_input_errors():

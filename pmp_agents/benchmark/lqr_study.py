@@ -138,6 +138,7 @@ def _row(
 def _train_sb3(algo: str, r: float, observe_time: bool, steps: int, seed: int) -> tuple[Any, float]:
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
 
     def make() -> ControlEnv:
         return ControlEnv(LQRUnevenProblem(r=r), observe_time=observe_time)
@@ -158,7 +159,12 @@ def _train_sb3(algo: str, r: float, observe_time: bool, steps: int, seed: int) -
             device="cpu",
         )
     elif algo == "sac":
-        env = make_vec_env(make, n_envs=1, seed=seed)
+        # reward normalisation (not observations): without it SAC's critic has to fit returns
+        # from ~0 to ~-10^3 (exploring the ±10 box from |q| <= 2) and, measured at 8k steps,
+        # ended 140-4800 % above the optimum (lr 3e-4/1e-3, ent_coef auto/0.01); with it 38 %
+        env = VecNormalize(
+            make_vec_env(make, n_envs=1, seed=seed), norm_obs=False, norm_reward=True, gamma=1.0
+        )
         model = SAC(
             "MlpPolicy",
             env,
@@ -179,9 +185,9 @@ def run_study(
     r_values: Sequence[float] = (0.0, 0.1),
     n_test: int = 2000,
     test_seed: int = 0,
-    seeds: Sequence[int] = (0,),
+    seeds: Sequence[int] = (0, 1),
     ppo_steps: int = 150_000,
-    sac_steps: int = 15_000,
+    sac_steps: int = 12_000,
     rl: bool = True,
     dpmp_iterations: int = 100,
     log: Callable[[str], None] = print,
@@ -260,20 +266,21 @@ def _study_r(
     run = rollout(problem, q_eval, controls=torch.zeros(len(q_eval), problem.num_steps, 1))
     add("zero control", "reference", run)
     for loss in ("pmp", "cost"):
-        model = DiscretePMP(problem, loss=loss, n_iterations=dpmp_iterations, seed=seeds[0])
-        tic = time.perf_counter()
-        model.learn()
-        train_s = time.perf_counter() - tic
-        run = rollout_model(model, problem, q_eval)
-        label = "PMP loss Σ‖H_u‖ (paper)" if loss == "pmp" else "direct J loss"
-        add(
-            f"DiscretePMP, {label}",
-            "open-loop plan F(q0)",
-            run,
-            train_s=train_s,
-            env_steps=model.num_timesteps,
-            seed=seeds[0],
-        )
+        for seed in seeds:
+            model = DiscretePMP(problem, loss=loss, n_iterations=dpmp_iterations, seed=seed)
+            tic = time.perf_counter()
+            model.learn()
+            train_s = time.perf_counter() - tic
+            run = rollout_model(model, problem, q_eval)
+            label = "PMP loss Σ‖H_u‖ (paper)" if loss == "pmp" else "direct J loss"
+            add(
+                f"DiscretePMP, {label}",
+                "open-loop plan F(q0)",
+                run,
+                train_s=train_s,
+                env_steps=model.num_timesteps,
+                seed=seed,
+            )
     if rl:
         for algo, steps in (("ppo", ppo_steps), ("sac", sac_steps)):
             for observe_time in (False, True):
@@ -338,21 +345,34 @@ def _aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 max(x["gap_percent"] for x in runs),
             )
             entry["train_s"] = float(np.mean([x["train_s"] for x in runs]))
+            entry["control_error_rms"] = [
+                None if v is None else float(np.mean([x["control_error_rms"][k] for x in runs]))
+                for k, v in enumerate(runs[0]["control_error_rms"])
+            ]
+            entry["seed_cost_range"] = (
+                min(x["mean_cost"] for x in runs),
+                max(x["mean_cost"] for x in runs),
+            )
         out.append(entry)
     return out
 
 
 def _table(res: dict[str, Any]) -> str:
     header = (
-        "| controller | class | mean J (95% CI) | gap to J* | RMS(u_k + K_k q_k), k=0..3 "
-        "| train time | env steps / queries |\n|---|---|---|---|---|---|---|\n"
+        "| controller | class | mean J (95% CI, or range over seeds) | gap to J* "
+        "| RMS(u_k + K_k q_k), k=0..3 | train time | env steps / queries |\n"
+        "|---|---|---|---|---|---|---|\n"
     )
     lines = []
     for row in _aggregate(res["rows"]):
         gap = f"{row['gap_percent']:+.3f} %"
         if "gap_range" in row:
-            gap += f" (seeds {row['gap_range'][0]:+.2f} … {row['gap_range'][1]:+.2f})"
-        ci = f"{row['mean_cost']:.5f} ({row['ci_low']:.5f}–{row['ci_high']:.5f})"
+            gap += f" ({row['gap_range'][0]:+.2f} … {row['gap_range'][1]:+.2f})"
+        if "seed_cost_range" in row:  # several seeds: mean over seeds, range of the seeds
+            lo, hi = row["seed_cost_range"]
+            ci = f"{row['mean_cost']:.5f} (seeds {lo:.5f}–{hi:.5f})"
+        else:
+            ci = f"{row['mean_cost']:.5f} ({row['ci_low']:.5f}–{row['ci_high']:.5f})"
         t = "–" if row["train_s"] is None else f"{row['train_s']:.1f} s"
         steps = "–" if row["env_steps"] is None else f"{row['env_steps']:,}"
         lines.append(
@@ -437,19 +457,21 @@ def render_markdown(results: dict[str, Any], figures: dict[str, str]) -> str:
         "## Protocol\n",
         f"* {proto['n_test_states']} test states `q0 ~ U(−2, 2)` (`split='test'`, seed "
         f"{proto['test_seed']}), the same for every row; {proto['evaluation']}.\n",
-        f"* CI: {proto['ci']}. `RMS(u_k + K_k q_k)` compares each row's control with the "
-        "optimal feedback at the state *that row* visits at step k (– where the optimal "
-        "control is not unique).\n",
+        f"* CI: {proto['ci']}. `RMS(u_k + K_k q_k)` (mean over seeds) compares each row's "
+        "control with the optimal feedback at the state *that row* visits at step k (– where "
+        "the optimal control is not unique).\n",
         f"* PPO: {proto['ppo_steps']:,} env steps (8 envs × 64 steps per rollout, batch 128, "
         "γ = 1, GAE λ 0.95, lr 3e-4, [64, 64]); SAC: "
-        f"{proto['sac_steps']:,} env steps (γ = 1, 500 warm-up steps, [64, 64]); otherwise SB3 "
-        f"defaults; seeds {proto['rl_seeds']}. γ = 1 because the episode return is exactly "
-        "`−J`. These are small budgets (about a minute each on one thread), not tuned "
-        "results.\n",
+        f"{proto['sac_steps']:,} env steps (γ = 1, 500 warm-up steps, [64, 64], rewards "
+        "normalised by `VecNormalize(norm_obs=False, norm_reward=True)`: without it SAC "
+        "ended 140–4800 % above the optimum at 8k steps in four settings tried, with it "
+        f"38 %); otherwise SB3 defaults; seeds {proto['rl_seeds']} (the table shows the mean "
+        "over seeds and the per-seed range). γ = 1 because the episode return is exactly "
+        "`−J`. These are small budgets (one to two minutes each on one thread), lightly "
+        "tuned, not the best these algorithms can do.\n",
         f"* DiscretePMP: paper settings ({proto['dpmp_iterations']} iterations × 1600 fresh "
-        "train states, 10 Adam steps per iteration, lr 1e-2 decayed linearly to 0), seed "
-        f"{proto['rl_seeds'][0]}; its open-loop plan is executed through `predict` with the "
-        "recurrent state.\n",
+        "train states, 10 Adam steps per iteration, lr 1e-2 decayed linearly to 0), the same "
+        "seeds; its open-loop plan is executed through `predict` with the recurrent state.\n",
         f"* Machine: {proto['machine']}, {proto['torch_threads']} torch thread; training "
         "times are wall-clock on a machine shared with other jobs.\n",
     ]
@@ -541,9 +563,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--docs", type=Path, default=None, help="write the markdown page here")
     parser.add_argument("--r", type=float, nargs="+", default=[0.0, 0.1])
     parser.add_argument("--n-test", type=int, default=2000)
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--ppo-steps", type=int, default=150_000)
-    parser.add_argument("--sac-steps", type=int, default=15_000)
+    parser.add_argument("--sac-steps", type=int, default=12_000)
     parser.add_argument("--dpmp-iterations", type=int, default=100)
     parser.add_argument("--no-rl", action="store_true", help="skip PPO/SAC")
     args = parser.parse_args(argv)
