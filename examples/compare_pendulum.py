@@ -29,7 +29,8 @@ from pmp_agents.benchmark.report import learned_flow_table, true_dynamics_table
 ROWS = ["zero", "random_hamiltonian", "neuralpmp_phase1", "neuralpmp", "sac_time", "oracle"]
 
 
-def main(argv: list[str] | None = None) -> int:
+def run(argv: list[str] | None = None):
+    """Run the comparison; returns the :class:`BenchmarkResults`."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--budget", type=int, default=20_000, help="env queries per learner (default %(default)s)."
@@ -73,6 +74,11 @@ def main(argv: list[str] | None = None) -> int:
         f"\nAll outputs (results.md, results.json, Pendulum-cont.png, TensorBoard) in "
         f"{args.out}/ ({results.total_wall_time_s:.0f} s)."
     )
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    run(argv)
     return 0
 
 

@@ -34,3 +34,15 @@ def test_custom_problem_example():
     assert result["episode_minus_J_error"] < 1e-10
     pb = example.DampedOscillator(omega=3.0)
     assert pb.config()["omega"] == 3.0 and pb.spec_id.endswith(":DampedOscillator")
+
+
+@pytest.mark.slow
+def test_compare_pendulum_example(tmp_path, capsys):
+    results = _load_example("compare_pendulum").run(
+        ["--quick", "--n-test", "60", "--out", str(tmp_path)]
+    )
+    rows = {r.key: r for r in results.envs[0].rows}
+    assert all(r.ok for r in rows.values()), {k: r.error for k, r in rows.items() if not r.ok}
+    assert rows["oracle"].mean_total_cost < rows["zero"].mean_total_cost
+    assert (tmp_path / "results.md").exists() and (tmp_path / "Pendulum-cont.png").exists()
+    assert "gap vs oracle" in capsys.readouterr().out

@@ -177,7 +177,8 @@ class BenchmarkConfig:
         model's own default, ``"all"`` every mode it offers.
     :param seeds: training seeds; seed-independent rows (zero control, oracle) run once.
     :param budget: env queries per learner (PPO/SAC timesteps, NeuralPMP phase-1
-        timesteps); None = each learner's tuned default (YAML / paper settings).
+        timesteps; its phase 2 then encodes ``budget · backward_budget_fraction`` states);
+        None = each learner's tuned default (YAML / the preset's iteration counts).
     :param n_test: number of test states (the paper: 2000).
     :param test_seed: seed of the test states.
     :param stats_seed: seed of the bootstrap draws.
@@ -546,7 +547,7 @@ def _sb3_runner(algo: str, observe_time: bool) -> FamilyRunner:
 def _quick_sb3_overrides(algo: str, ctx: RunContext) -> dict[str, Any]:
     """Make a tiny budget meaningful: SAC starts learning within it."""
     if algo == "sac" and ctx.budget is not None:
-        return {"learning_starts": max(1, ctx.budget // 4)}
+        return {"learning_starts": max(1, ctx.budget // 2)}
     return {}
 
 
@@ -640,7 +641,13 @@ def _random_hamiltonian_runner(preset: str) -> FamilyRunner:
 
 
 def _neuralpmp_runner(preset: str, phase1_key: str, full_key: str) -> FamilyRunner:
-    """Train once: phase 1 (evaluated as ``phase1_key``), then phase 2 (``full_key``)."""
+    """Train once: phase 1 (evaluated as ``phase1_key``), then phase 2 (``full_key``).
+
+    Budgets: with ``budget=None`` both phases run the preset's iteration counts; otherwise
+    phase 1 spends ``budget`` env queries and phase 2 ``round(budget ·
+    backward_budget_fraction)`` encoded states (phase 2 queries no env). The env-queries
+    column of both rows is the phase-1 count.
+    """
 
     def run(ctx: RunContext, keys: list[str]) -> list[RowOutcome]:
         cls = _neuralpmp_cls()
@@ -667,9 +674,13 @@ def _neuralpmp_runner(preset: str, phase1_key: str, full_key: str) -> FamilyRunn
             return rows
         ctx.log(f"NeuralPMP[{preset}] phase 2 ...")
         t1 = time.perf_counter()
+        back_budget = None
+        if budget is not None:  # phase 2 counts states encoded, not env queries
+            frac = float(getattr(model, "backward_budget_fraction", 0.5))
+            back_budget = max(1, round(budget * frac))
         try:
             model.learn(
-                total_timesteps=budget,
+                total_timesteps=back_budget,
                 phase="backward",
                 tb_log_name=f"{full_key}__seed{ctx.seed}",
                 reset_num_timesteps=False,
