@@ -74,18 +74,23 @@ class OracleResult:
 #:   wrong-way extremals (mean 7.0-14.4, random 1.68) and never improved a single state.
 #: - CartPole: near-linear, effectively convex around the upright: one restart from u=0.
 #: - MountainCar T=1: nothing is reachable (J ≈ zero control); one restart.
-#: - MountainCar T=200: non-convex (the car must pump). Gradient descent from u=0 stalls in
-#:   the valley; bang-bang pumping schedules ("back-then-forward" switching at several
-#:   times) and the rolled-out feedback u = sign(v) give starting points in the right
-#:   basin; the best per state is kept.
+#: - MountainCar T=200 (any horizon > 10): non-convex (the car must pump, and states near the
+#:   hill top with v > 0 go over it into the next valley). L-BFGS from u=0, bang-bang
+#:   "back-then-forward" schedules, the rolled-out u = sign(v) or an energy-regulation +
+#:   LQR-capture feedback all stalled far away (mean J 175-722 after 225 iterations). What
+#:   works: grid dynamic programming ("dp", :func:`grid_dp_controls`, 161x61 cells over
+#:   ``dp_bounds``, 11 control levels, ~16 s) gives J 61.75 (SPEC §6 optimum 56.45), and
+#:   L-BFGS polishes it to 59.09 / 58.67 / 58.52 after 50 / 75 / 100 iterations (~2-4 s per
+#:   iteration on a loaded machine: one fwd+bwd of 200 steps x 2 substeps costs 0.9 s).
 #: - LQR-uneven: convex quadratic; one restart.
 ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     "PendulumProblem": {"inits": ["zero"], "max_iters": 200},
     "CartPoleProblem": {"inits": ["zero"], "max_iters": 300},
     "MountainCarProblem": {"inits": ["zero"], "max_iters": 100},
     "MountainCarProblem@long": {
-        "inits": ["zero", "pump-feedback", "switch-0.1", "switch-0.2", "switch-0.3"],
-        "max_iters": 600,
+        "inits": ["dp"],
+        "max_iters": 100,
+        "dp_bounds": [[-1.7, 2.7], [-0.09, 0.09]],
     },
     "LQRUnevenProblem": {"inits": ["zero"], "max_iters": 100},
     "default": {"inits": ["zero", "random", "random"], "max_iters": 300},
@@ -158,10 +163,82 @@ def initial_controls(
             return rollout(problem, q0, policy=feedback, compute_eval=False).controls.clone()
     if name == "energy-capture":
         return _mountaincar_energy_capture(problem, q0)
+    if name == "dp":
+        bounds = _settings_for(problem).get("dp_bounds")
+        if bounds is None:
+            raise ValueError(
+                f"the 'dp' initial guess needs grid bounds for {type(problem).__name__}; "
+                "add 'dp_bounds': [[x_lo, x_hi], [v_lo, v_hi]] to its ORACLE_SETTINGS entry."
+            )
+        return grid_dp_controls(problem, q0, bounds)
     raise ValueError(
         f"unknown initial guess {name!r}; valid: 'zero', 'const+', 'const-', 'random', "
-        "'switch-<fraction>', 'pump-feedback', 'energy-capture' (MountainCar only)."
+        "'switch-<fraction>', 'pump-feedback', 'energy-capture' (MountainCar only), 'dp' "
+        "(problems with a 2-D state, scalar control and dp_bounds in ORACLE_SETTINGS)."
     )
+
+
+def grid_dp_controls(
+    problem: ControlProblem,
+    q0: torch.Tensor,
+    bounds: Sequence[Sequence[float]],
+    cells: Sequence[int] = (161, 61),
+    levels: int = 11,
+) -> torch.Tensor:
+    """Controls from backward dynamic programming on a state grid (2-D state, scalar control).
+
+    ``V_N = g`` on a ``cells[0] × cells[1]`` grid over ``bounds`` (``[[lo, hi], [lo, hi]]``), then
+    ``V_k(q) = min_u [∫l + V_{k+1}(q_next)]`` over ``levels`` controls evenly spaced in the
+    inner 98% of the box, with ``q_next`` from the env's own integrator and ``V_{k+1}``
+    interpolated bilinearly (clamped to the grid). The greedy controls of those value
+    functions are then rolled out from ``q0`` in the exact dynamics. A global, if coarse,
+    solution: it picks the right basin (e.g. how many swings MountainCar needs) for L-BFGS.
+    """
+    if problem.state_dim != 2 or problem.control_dim != 1:
+        raise ValueError(
+            f"grid DP needs state_dim 2 and control_dim 1; {type(problem).__name__} has "
+            f"{problem.state_dim} and {problem.control_dim}."
+        )
+    low, high = _box(problem)
+    centre, half = 0.5 * (low + high), 0.5 * (high - low)
+    u_levels = centre + half * torch.linspace(-0.98, 0.98, levels, dtype=torch.float64)
+    (x_lo, x_hi), (v_lo, v_hi) = bounds
+    nx, nv = int(cells[0]), int(cells[1])
+    xs = torch.linspace(float(x_lo), float(x_hi), nx, dtype=torch.float64)
+    vs = torch.linspace(float(v_lo), float(v_hi), nv, dtype=torch.float64)
+    grid = torch.cartesian_prod(xs, vs)  # [cells², 2], row-major in (x, v)
+    durations = problem.step_durations
+
+    def interp(values: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        fx = ((q[:, 0] - xs[0]) / (xs[1] - xs[0])).clamp(0, nx - 1 - 1e-9)
+        fv = ((q[:, 1] - vs[0]) / (vs[1] - vs[0])).clamp(0, nv - 1 - 1e-9)
+        ix, iv = fx.floor().long(), fv.floor().long()
+        ax, av = fx - ix, fv - iv
+        table = values.reshape(nx, nv)
+        v00, v01 = table[ix, iv], table[ix, iv + 1]
+        v10, v11 = table[ix + 1, iv], table[ix + 1, iv + 1]
+        return (1 - ax) * ((1 - av) * v00 + av * v01) + ax * ((1 - av) * v10 + av * v11)
+
+    def step_all(q: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        qq = q.repeat_interleave(levels, 0)
+        uu = u_levels.repeat(q.shape[0])[:, None]
+        q_next, cost = problem.integrate_interval(qq, uu, float(durations[k]))
+        return q_next, cost
+
+    with torch.no_grad():
+        values = [torch.empty(0)] * (problem.num_steps + 1)
+        values[-1] = problem.terminal_cost(grid)
+        for k in range(problem.num_steps - 1, -1, -1):
+            q_next, cost = step_all(grid, k)
+            total = (cost + interp(values[k + 1], q_next)).reshape(-1, levels)
+            values[k] = total.min(1).values
+
+        def greedy(q: torch.Tensor, k: int, t: float) -> torch.Tensor:
+            q_next, cost = step_all(q, k)
+            total = (cost + interp(values[k + 1], q_next)).reshape(-1, levels)
+            return u_levels[total.argmin(1)][:, None].to(q.dtype)
+
+        return rollout(problem, q0, policy=greedy, compute_eval=False).controls.clone()
 
 
 def _mountaincar_energy_capture(problem: ControlProblem, q0: torch.Tensor) -> torch.Tensor:

@@ -125,6 +125,7 @@ def test_initial_guesses_stay_inside_box():
         "switch-0.3",
         "pump-feedback",
         "energy-capture",
+        "dp",
     ]:
         u = initial_controls(problem, q0, name, rng)
         assert u.shape == (4, 20, 1)
