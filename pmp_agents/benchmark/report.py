@@ -56,6 +56,22 @@ Pendulum learned-flow 0.1535 vs true eval 0.258 and J 9.18 (zero control 5.09); 
 learned-flow 0.0192 vs true eval 384.
 """
 
+SCHEMA_NOTE = """\
+## Output files
+
+`--out DIR` receives `results.json` (every number above plus the full protocol, seeds,
+configuration and package versions; schema `pmp-agents-benchmark/1`, documented in
+`pmp_agents.benchmark.harness.BenchmarkResults`; `load_results(path)` reads it back),
+`results.md` (these tables), one PNG per env (`{env}.png`: mean ± √(adjusted variance) of the
+eval cost over time, true dynamics and learned flow), TensorBoard runs
+(`tensorboard/eval/{env}/{row}`: `eval/true_dynamics/eval_cost_mean` etc. against the control
+index k; `tensorboard/train/{env}`: the learners' own training logs) and the trained models
+(`models/{env}/`). Each row of `results.json` holds, per metric, the mean, adjusted variance
+and 95% CI at every evaluation time, `J`, the running and terminal costs, the optimality gap,
+wall times, env queries, the learner's settings and, for a failed row, its error and
+traceback.
+"""
+
 
 # ======================================================================= formatting
 def _f(x: float | None, digits: int = 4) -> str:
@@ -313,7 +329,9 @@ def render_markdown(
 def plot_env(env: EnvResult, path: str | os.PathLike) -> Path:
     """Eval cost over time per row, mean ± √(adjusted variance), like the paper's figure.
 
-    Left: true dynamics (every row); right: learned flow (Hamiltonian rows), if any.
+    Left: true dynamics (every row; one colour per model, one line style per control
+    mode); right: learned flow (one line per Hamiltonian model: it does not depend on the
+    control mode), if any.
     """
     import matplotlib
 
@@ -323,16 +341,27 @@ def plot_env(env: EnvResult, path: str | os.PathLike) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     ok = [r for r in env.rows if r.ok]
-    flow_rows = [r for r in ok if r.learned_flow is not None]
+    flow_rows, seen = [], set()
+    for r in ok:
+        if r.learned_flow is not None and (r.key, r.seed) not in seen:
+            seen.add((r.key, r.seed))
+            flow_rows.append(r)
     panels = [("true dynamics (all rows)", ok, "true_dynamics")]
     if flow_rows:
         panels.append(
-            ("learned flow (Hamiltonian rows, the paper's metric)", flow_rows, "learned_flow")
+            ("learned flow (Hamiltonian models, the paper's metric)", flow_rows, "learned_flow")
         )
-    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 4.8), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.8 * len(panels), 5.2), squeeze=False)
     t = np.asarray(env.time_grid)
-    cmap = plt.get_cmap("tab20")
-    colors = {r.name: cmap(i % 20) for i, r in enumerate(ok)}
+    palette = list(plt.get_cmap("tab10").colors) + list(plt.get_cmap("Dark2").colors)
+    fixed = {"zero": "0.45", "oracle": "black", "random": "0.7"}
+    keys = [k for k in dict.fromkeys(r.key for r in ok) if k not in fixed]
+    colours = {**{k: palette[i % len(palette)] for i, k in enumerate(keys)}, **fixed}
+    styles = ["-", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1, 1, 1))]
+    mode_rank: dict[tuple, int] = {}
+    for r in ok:
+        group = [x for x in ok if x.key == r.key and x.seed == r.seed]
+        mode_rank[(r.key, r.seed, r.control_mode)] = group.index(r)
     for ax, (title, rows, metric) in zip(axes[0], panels):
         all_vals = []
         for r in rows:
@@ -340,9 +369,18 @@ def plot_env(env: EnvResult, path: str | os.PathLike) -> Path:
             mean = np.array([np.nan if v is None else v for v in st.mean], dtype=float)
             var = np.array([np.nan if v is None else v for v in st.adjusted_variance], dtype=float)
             sd = np.sqrt(np.clip(var, 0.0, None))
-            style = "--" if r.key in ("oracle", "zero") else "-"
-            ax.plot(t, mean, style, color=colors[r.name], label=r.name, lw=1.5)
-            ax.fill_between(t, mean - sd, mean + sd, color=colors[r.name], alpha=0.15, lw=0)
+            if r.key in ("oracle", "zero"):
+                style = "--"
+            elif metric == "learned_flow":
+                style = "-"
+            else:
+                style = styles[mode_rank[(r.key, r.seed, r.control_mode)] % len(styles)]
+            label = r.name if metric == "true_dynamics" else r.label
+            if metric == "learned_flow" and r.seed is not None and len(env_seeds(env)) > 1:
+                label += f" (seed {r.seed})"
+            colour = colours[r.key]
+            ax.plot(t, mean, linestyle=style, color=colour, label=label, lw=1.6)
+            ax.fill_between(t, mean - sd, mean + sd, color=colour, alpha=0.12, lw=0)
             all_vals.append(mean[np.isfinite(mean)])
         vals = np.concatenate(all_vals) if all_vals else np.array([])
         pos = vals[vals > 0]
@@ -351,13 +389,15 @@ def plot_env(env: EnvResult, path: str | os.PathLike) -> Path:
             ax.set_ylim(bottom=max(pos.min() * 0.5, 1e-12))
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("t")
-        ax.set_ylabel("eval cost (mean ± √adjusted variance)")
+        ax.set_ylabel("eval cost: mean ± √(adjusted variance)")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=6.5, loc="best")
+        ax.legend(
+            fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False
+        )
     n = ok[0].true_dynamics["eval_cost"].n if ok else 0
     fig.suptitle(f"{env.key}: eval cost over {n} test states", fontsize=11)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
@@ -473,5 +513,5 @@ def write_docs(results: BenchmarkResults, path: str | os.PathLike) -> Path:
         "",
     ]
     body = render_markdown(results, images=images, title="Results", heading_level=2)
-    path.write_text("\n".join(head) + "\n" + body, encoding="utf-8")
+    path.write_text("\n".join(head) + "\n" + body + "\n" + SCHEMA_NOTE, encoding="utf-8")
     return path
