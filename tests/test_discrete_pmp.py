@@ -321,3 +321,6 @@ def test_lqr_study_smoke(tmp_path):
     assert "## r = 0.1" in text and "Conclusion" in text
     assert (tmp_path / "docs" / "study" / "r0.1.png").exists()
     assert (tmp_path / "out" / "results.json").exists()
+    docs.unlink()
+    lqr_study.main(["--from-json", str(tmp_path / "out" / "results.json"), "--docs", str(docs)])
+    assert docs.read_text() == text  # re-rendered from the JSON without rerunning
