@@ -348,6 +348,14 @@ class DiscretePMP(BaseAlgorithm):
     ablation 0.027 % at r = 0.1 (there ``|r u_k + p_{k+1}|`` is a preconditioned gradient on
     ``J``) but has an exactly zero gradient at r = 0 and stays at the untrained +657 %.
 
+    **Beyond the LQR.** The PMP loss is zero at *every* stationary point of ``J``, and
+    gradient training finds a local one. Measured with the defaults except
+    ``batch_size=640`` (T=1, dt=0.05, 2000 test states, true RK4 dynamics, seed 0):
+    CartPole-cont J = 0.048 (``loss="pmp"``) and 0.0016 (``loss="cost"``; zero control 13.2,
+    oracle 2.6e-4); Pendulum-cont J ≈ 14.4 with either loss and lr 1e-2 … 3e-4, worse than
+    zero control (5.09; oracle 1.606): from a near-zero plan it converges to the swing-over
+    extremal, where the wrapped terminal cost makes ``J`` discontinuous in ``u``.
+
     **Acting.** ``predict`` returns ``u_k`` of the plan ``F_θ(q0)``. The recurrent ``state``
     ``[n_envs, 1 + n]`` holds ``(k, q0)``; ``state=None`` or ``episode_start=True`` starts a
     plan at the observed state with ``k = 0``. With an ``observe_time`` observation (``n + 1``
