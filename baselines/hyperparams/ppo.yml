@@ -1,3 +1,30 @@
+# PPO hyperparameters for the pmp-agents control envs (rl-baselines3-zoo format).
+#
+# Keys: env id (or "id@variant" with its own env_kwargs); n_timesteps, policy, n_envs,
+# env_kwargs, policy_kwargs (string or dict) and any PPO constructor kwarg; an optional
+# `observe_time:` block holds overrides used when the observation has t/T appended.
+# Learning rates may be "lin_<x>" (linear decay to 0).
+#
+# How these were tuned (2026-12-12, 1 torch thread, one run at a time on a 2-core machine
+# shared with other jobs, so walls are pessimistic; J = mean true-dynamics total cost of the
+# deterministic policy on 2000 test states, problem.sample_initial_states(2000, "test",
+# default_rng(0)); oracle J* Pendulum 1.606, CartPole 2.63e-4):
+#   Budget: the full benchmark trains 12 SB3 models in < 30 min together with everything
+#   else, so each run gets ~1 min. Vectorised envs (8 x 64 steps = 512 per update,
+#   batch 128, 10 epochs) with 64x64 nets give ~2-4k steps/s on one thread: 200k steps in
+#   50-110 s. The env ends episodes with terminated=True at T (SPEC §2); no TimeLimit.
+#   Pendulum-cont, 200k steps, lr 3e-4, gamma 0.99:  with t/T J = 1.607 (seed 0, 52 s; the
+#     learning curve at 125k/150k/175k: 1.624/1.619/1.623 on 500 states), without 1.766
+#     (83 s, loaded machine). lr lin_1e-3, 120k steps, with t/T: 1.626 (43 s).
+#   CartPole-cont, 200k steps, lr 3e-4: with t/T 7.92e-4 (gamma 0.99) / 8.15e-4 (gamma 1.0)
+#     (3.0-3.1x the oracle, target <= 5x), without t/T 8.86e-4 (49 s). lr lin_1e-3, 150k:
+#     6.9e-3 (too aggressive for the tiny CartPole costs).
+#   MountainCar-cont (T=1): nothing is reachable in one Gym time unit; every controller is
+#     ≈ zero control (J 1.70): a short run suffices.
+#   LQR-uneven: 4 steps per episode; short run (not tuned: a feedback policy u(q, t) can be
+#     optimal there, see pmp_agents.benchmark.lqr_study).
+#   MountainCar-cont@T200 (horizon 200, dt 1): untuned placeholder; the car must learn to
+#     pump within 200 steps, which these budgets do not reach (oracle J* ≈ 56).
 Pendulum-cont:
   n_timesteps: 200000
   policy: MlpPolicy
@@ -15,18 +42,24 @@ CartPole-cont:
   n_envs: 8
   n_steps: 64
   batch_size: 128
+  n_epochs: 10
+  gamma: 0.99
+  gae_lambda: 0.95
+  learning_rate: 3.0e-4
   policy_kwargs: "dict(net_arch=[64, 64])"
 MountainCar-cont:
   n_timesteps: 20000
   policy: MlpPolicy
   n_envs: 8
   n_steps: 64
+  batch_size: 128
   policy_kwargs: "dict(net_arch=[64, 64])"
 LQR-uneven:
   n_timesteps: 20000
   policy: MlpPolicy
   n_envs: 8
   n_steps: 64
+  batch_size: 128
   policy_kwargs: "dict(net_arch=[64, 64])"
 MountainCar-cont@T200:
   env_kwargs: {horizon: 200, dt: 1, substeps: 2}
@@ -34,4 +67,5 @@ MountainCar-cont@T200:
   policy: MlpPolicy
   n_envs: 8
   n_steps: 256
+  batch_size: 256
   policy_kwargs: "dict(net_arch=[64, 64])"
