@@ -1044,7 +1044,15 @@ def _machine(threads: int) -> dict[str, Any]:
         "processor": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "torch_threads": threads,
+        "load_average_start": _loadavg(),
     }
+
+
+def _loadavg() -> float | None:
+    try:
+        return float(os.getloadavg()[0])
+    except (OSError, AttributeError):  # pragma: no cover - not on every platform
+        return None
 
 
 def _protocol(cfg: BenchmarkConfig) -> dict[str, Any]:
@@ -1349,6 +1357,7 @@ def run_benchmark(
     specs = cfg.env_specs()
     cfg.model_keys()  # validate before any work
     t0 = time.perf_counter()
+    machine = _machine(int(cfg.threads))
     if cfg.jobs == 1:
         envs = [run_env(spec, cfg, out) for spec in specs]
     else:
@@ -1357,7 +1366,7 @@ def run_benchmark(
         config=cfg,
         protocol=_protocol(cfg),
         versions=_versions(),
-        machine=_machine(int(cfg.threads)),
+        machine={**machine, "load_average_end": _loadavg()},
         envs=envs,
         total_wall_time_s=time.perf_counter() - t0,
         created=datetime.now(timezone.utc).isoformat(timespec="seconds"),

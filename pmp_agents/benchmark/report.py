@@ -51,9 +51,10 @@ metric (every row) feeds the controls the model outputs into the env's own integ
 one `env.step` uses), evaluates the states actually reached and adds up the real cost `J`;
 that is what a user of the controller gets, and the oracle (direct trajectory optimisation
 of the same piecewise-constant controls) bounds it from below. The reference code never
-integrates the true dynamics (SPEC §5.1); measured with its shipped weights (SPEC §6):
-Pendulum learned-flow 0.1535 vs true eval 0.258 and J 9.18 (zero control 5.09); CartPole
-learned-flow 0.0192 vs true eval 384.
+integrates the true dynamics. Measured with its shipped weights on our test states:
+Pendulum learned-flow eval(q_T) 0.1535 vs true-dynamics eval(q_T) 0.258 and J 9.18 (zero
+control: J 5.09); CartPole learned-flow 0.0192 vs true-dynamics 384 (its force was not
+clipped).
 """
 
 SCHEMA_NOTE = """\
@@ -100,6 +101,13 @@ def _gap(g: float | None) -> str:
 
 def _queries(n: int | None) -> str:
     return "—" if n is None else f"{n:,}"
+
+
+def _load(machine: dict) -> str:
+    start, end = machine.get("load_average_start"), machine.get("load_average_end")
+    if start is None:
+        return "n/a"
+    return f"{start:.1f} at the start, {end:.1f} at the end" if end is not None else f"{start:.1f}"
 
 
 def _secs(s: float | None) -> str:
@@ -275,8 +283,9 @@ def render_markdown(
         cmd = " ".join(results.command) if results.command else "(API call)"
         lines += [
             f"Generated {results.created} by `{cmd}` in {results.total_wall_time_s / 60:.1f} min "
-            f"({results.machine.get('cpu_count')} CPUs, torch threads "
-            f"{results.machine.get('torch_threads')}; pmp-agents "
+            f"({results.machine.get('cpu_count')} CPUs, {results.config.jobs} worker "
+            f"process(es) × {results.machine.get('torch_threads')} torch thread(s), load "
+            f"average {_load(results.machine)}; pmp-agents "
             f"{results.versions.get('pmp-agents')}, torch {results.versions.get('torch')}, SB3 "
             f"{results.versions.get('stable-baselines3')}, git "
             f"{(results.versions.get('git_commit') or 'n/a')[:10]}).",
