@@ -23,6 +23,7 @@ __all__ = [
     "ACTIVATIONS",
     "mlp",
     "HamiltonianNet",
+    "ControlAffineHamiltonianNet",
     "AdjointNet",
     "HamiltonianEncoder",
     "HamiltonianDecoder",
@@ -221,3 +222,115 @@ class HamiltonianDecoder(_Scaled):
         y = self.net(z)
         n = self.state_dim
         return y[..., :n] * self.q_scale + self.q_shift, y[..., n:] * self.p_scale
+
+
+class ControlAffineHamiltonianNet(_Scaled):
+    """A reduced Hamiltonian with the structure of control-affine problems (ours).
+
+    For ``f(q, u) = a(q) + B(q) u`` and ``l(q, u) = l₀(q) + Σᵢ Rᵢ uᵢ²`` on a control box
+    (problems that declare ``control_weights``), the reduced Hamiltonian is exactly
+
+        h(q, p) = p·a(q) + l₀(q) + Σᵢ min_{uᵢ ∈ [lowᵢ, highᵢ]} (bᵢ uᵢ + Rᵢ uᵢ²),  b = B(q)ᵀp,
+
+    with the inner minimum in closed form (``uᵢ = clip(−bᵢ / 2Rᵢ)``). Here ``a``, ``B`` and
+    ``l₀`` are MLPs of ``q`` alone, learned from the same black-box targets as the plain
+    :class:`HamiltonianNet` (values of ``h`` and, by the envelope theorem, its gradients).
+    ``R`` and the box are the problem's declared ``control_weights`` and control bounds;
+    nothing else about ``f``, ``l`` or ``g`` is assumed. It is still a function
+    ``h_θ(q, p) -> [B]`` whose flow is integrated by :mod:`pmp_agents.flows`.
+
+    :param state_dim: ``n``.
+    :param control_dim: ``m``.
+    :param hidden: hidden widths of each of the three MLPs.
+    :param control_weights: ``R`` (length ``m``, all > 0).
+    :param control_low: box lower bounds (length ``m``).
+    :param control_high: box upper bounds (length ``m``).
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        control_dim: int,
+        hidden: Sequence[int] = (64, 64),
+        activation: str = "tanh",
+        control_weights: Sequence[float] = (1.0,),
+        control_low: Sequence[float] = (-1.0,),
+        control_high: Sequence[float] = (1.0,),
+    ) -> None:
+        super().__init__(state_dim)
+        n, m = state_dim, control_dim
+        self.control_dim = m
+        # one MLP of q with three heads: a(q) [n], B(q) [n·m], l₀(q) [1]
+        self.body = mlp(n, hidden, n + n * m + 1, activation)
+        r = torch.as_tensor(control_weights, dtype=torch.float32).reshape(m)
+        if not bool((r > 0).all()):
+            raise ValueError(f"control_weights must be > 0; received {r.tolist()}.")
+        self.register_buffer("control_weights", r)
+        self.register_buffer("control_low", torch.as_tensor(control_low).float().reshape(m))
+        self.register_buffer("control_high", torch.as_tensor(control_high).float().reshape(m))
+        self.register_buffer("h_scale", torch.ones(()))
+        self.register_buffer("drift_scale", torch.ones(n))
+        self.register_buffer("input_scale", torch.ones(n))
+        self.register_buffer("cost_scale", torch.ones(()))
+
+    def _heads(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        n, m = self.state_dim, self.control_dim
+        a = out[:, :n] * self.drift_scale
+        b_mat = out[:, n : n + n * m].reshape(-1, n, m) * self.input_scale[:, None]
+        l0 = out[:, n + n * m] * self.cost_scale
+        return a, b_mat, l0
+
+    def parts(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(a(q) [B, n], B(q) [B, n, m], l₀(q) [B])``."""
+        return self._heads(self.body((q - self.q_shift) / self.q_scale))
+
+    def _control(self, b: torch.Tensor) -> torch.Tensor:
+        u = -0.5 * b / self.control_weights
+        return torch.maximum(torch.minimum(u, self.control_high), self.control_low)
+
+    def _value(self, q: torch.Tensor, p: torch.Tensor):
+        a, b_mat, l0 = self.parts(q)
+        b = torch.einsum("bnm,bn->bm", b_mat, p)
+        u = self._control(b)
+        h = (p * a).sum(-1) + l0 + (b * u + self.control_weights * u * u).sum(-1)
+        return h, a, b_mat, u
+
+    def forward(self, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """``q [B, n]``, ``p [B, n]`` → ``h [B]``."""
+        return self._value(q, p)[0]
+
+    def control(self, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """The model's own minimiser ``u(q, p) [B, m]``."""
+        return self._value(q, p)[3]
+
+    def gradients(self, q: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(∂h/∂q, ∂h/∂p)`` with ordinary differentiable ops (one autograd level).
+
+        ``∂h/∂p = a + B u`` and ``∂h/∂q = J_aᵀp + ∇l₀ + Σᵢⱼ pᵢ uⱼ ∇Bᵢⱼ`` (envelope theorem:
+        the inner minimum's derivative in ``b`` is ``u``), the q-Jacobians by explicit
+        backpropagation through the MLP. Equal to autograd of :meth:`forward` (tested).
+        """
+        n, m = self.state_dim, self.control_dim
+        x = (q - self.q_shift) / self.q_scale
+        layers = list(self.body)
+        linears = [mod for mod in layers if isinstance(mod, nn.Linear)]
+        acts = [mod for mod in layers if not isinstance(mod, nn.Linear)]
+        derivs = []
+        z = x
+        for lin, act in zip(linears[:-1], acts):
+            pre = torch.nn.functional.linear(z, lin.weight, lin.bias)
+            z = act(pre)
+            derivs.append(_activation_derivative(act, pre, z))
+        out = torch.nn.functional.linear(z, linears[-1].weight, linears[-1].bias)
+        a, b_mat, l0 = self._heads(out)
+        b = torch.einsum("bnm,bn->bm", b_mat, p)
+        u = self._control(b)
+        h_p = a + torch.einsum("bnm,bm->bn", b_mat, u)
+        # cotangent of the MLP output for ∂h/∂q
+        co_a = p * self.drift_scale
+        co_b = (p[:, :, None] * u[:, None, :]) * self.input_scale[:, None]
+        co_l = self.cost_scale.expand(q.shape[0], 1)
+        g = torch.cat([co_a, co_b.reshape(-1, n * m), co_l], 1) @ linears[-1].weight
+        for lin, d in zip(reversed(linears[:-1]), reversed(derivs)):
+            g = (g * d) @ lin.weight
+        return g / self.q_scale, h_p

@@ -76,10 +76,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         "hamiltonian_learning_rate": None,
         "exploration_noise": 0.0,
         "bounded_replay": False,
+        "probe_costates": False,
         "backward_hamiltonian_matching": 0.0,
         "init_decoder_from_phase1": False,
         "keep_best": False,
         "control_mode": "open_loop",
+        "hamiltonian_structure": "mlp",
         "forward_iterations": 600,
         "backward_iterations": 300,
         "warmup_iterations": 0,
@@ -101,11 +103,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         "hamiltonian_learning_rate": 3e-3,
         "exploration_noise": 0.3,
         "bounded_replay": True,
+        "probe_costates": True,
         "backward_hamiltonian_matching": 10.0,
         "init_decoder_from_phase1": True,
         "keep_best": True,
-        "control_mode": "costate_feedback_midpoint",
-        "forward_iterations": 600,
+        "control_mode": "shooting_costate_feedback_midpoint",
+        "hamiltonian_structure": "auto",
+        "forward_iterations": 400,
         "backward_iterations": 150,
         "warmup_iterations": 100,
         "search_interval": 25,
@@ -181,6 +185,11 @@ def _reject_observation_wrappers(env: Any) -> None:
                 "state q; NeuralPMP needs the raw state. To fix, remove that wrapper."
             )
         e = e.env
+
+
+def _log_uniform(shape: tuple[int, ...], dtype: torch.dtype, decades: float = 3.0) -> torch.Tensor:
+    """Factors ``10^U(−decades, 0)``: noise magnitudes spread over several scales."""
+    return torch.pow(10.0, -decades * torch.rand(shape, dtype=dtype))
 
 
 def _problem_spec(problem: ControlProblem) -> dict[str, Any]:
@@ -302,6 +311,10 @@ class NeuralPMP(BaseAlgorithm):
         "adjoint_feedback_midpoint",
         "time_adjoint_feedback",
         "time_adjoint_feedback_midpoint",
+        "shooting_open_loop",
+        "shooting_open_loop_midpoint",
+        "shooting_costate_feedback",
+        "shooting_costate_feedback_midpoint",
     )
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = PRESETS
     policy: HamiltonianPolicy
@@ -329,11 +342,13 @@ class NeuralPMP(BaseAlgorithm):
         cost_search: bool | None = None,
         exploration_noise: float | None = None,
         bounded_replay: bool | None = None,
+        probe_costates: bool | None = None,
         backward_hamiltonian_matching: float | None = None,
         init_decoder_from_phase1: bool | None = None,
         keep_best: bool | None = None,
         joint: bool = False,
         control_mode: str | None = None,
+        hamiltonian_structure: str | None = None,
         solver: str = "rk4",
         solver_method: str | None = None,
         substeps: int = 1,
@@ -342,11 +357,14 @@ class NeuralPMP(BaseAlgorithm):
         warmup_iterations: int | None = None,
         search_interval: int | None = None,
         search_states: int = 32,
-        search_samples: int = 64,
-        search_rounds: int = 4,
+        search_samples: int = 48,
+        search_rounds: int = 5,
+        distill_steps: int = 10,
+        act_search_rounds: int = 4,
+        act_search_samples: int = 32,
         backward_budget_fraction: float = 0.025,
-        eval_interval: int = 50,
-        n_eval_states: int = 200,
+        eval_interval: int = 100,
+        n_eval_states: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
@@ -412,10 +430,12 @@ class NeuralPMP(BaseAlgorithm):
             "gradient_steps": gradient_steps,
             "exploration_noise": exploration_noise,
             "bounded_replay": bounded_replay,
+            "probe_costates": probe_costates,
             "backward_hamiltonian_matching": backward_hamiltonian_matching,
             "init_decoder_from_phase1": init_decoder_from_phase1,
             "keep_best": keep_best,
             "control_mode": control_mode,
+            "hamiltonian_structure": hamiltonian_structure,
             "forward_iterations": forward_iterations,
             "backward_iterations": backward_iterations,
             "warmup_iterations": warmup_iterations,
@@ -464,6 +484,9 @@ class NeuralPMP(BaseAlgorithm):
         self.search_states = int(search_states)
         self.search_samples = int(search_samples)
         self.search_rounds = int(search_rounds)
+        self.distill_steps = int(distill_steps)
+        self.act_search_rounds = int(act_search_rounds)
+        self.act_search_samples = int(act_search_samples)
         self._cost_queries = 0
         self.n_eval_states = int(n_eval_states)
         self._control_mode = "open_loop"
@@ -522,6 +545,8 @@ class NeuralPMP(BaseAlgorithm):
             "_search_costates",
             "_phase2_x",
             "_phase2_y",
+            "_table_p",
+            "_table_valid",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -557,6 +582,13 @@ class NeuralPMP(BaseAlgorithm):
                 f"state_dim={n} (expected ({n},) or ({n + 1},) with observe_time)."
             )
         arch = default_architecture(pb)
+        structure = self.hamiltonian_structure
+        if structure == "auto":
+            structure = "control_affine" if pb.control_weights is not None else "mlp"
+        arch["hamiltonian_structure"] = structure
+        if structure == "control_affine":
+            arch["hamiltonian_hidden"] = (32, 32)
+            arch["control_weights"] = [float(r) for r in pb.control_weights]
         arch.update(self.policy_kwargs)
         self.policy = self.policy_class(
             self.observation_space, self.action_space, self.lr_schedule, state_dim=n, **arch
@@ -641,10 +673,13 @@ class NeuralPMP(BaseAlgorithm):
         n_steps = pb.num_steps
         states = []
         with torch.no_grad():
-            for frac in (0.0, 0.5, -0.5, 1.0, -1.0):
+            for frac in (0.0, 0.25, -0.25):
                 u = (frac * hi if frac >= 0 else -frac * lo).expand(pool.shape[0], -1)
                 ctrl = u[:, None, :].expand(-1, n_steps, -1).contiguous()
-                states.append(rollout(pb, pool, controls=ctrl, compute_eval=False).states)
+                res = rollout(pb, pool, controls=ctrl, compute_eval=False)
+                states.append(res.states)
+                if frac == 0.0:
+                    cost_zero = float(res.total_cost.mean())
         qs = torch.cat(states).reshape(-1, pb.state_dim)
         qs = qs[torch.isfinite(qs).all(1)]
         q_shift = qs.mean(0)
@@ -657,9 +692,25 @@ class NeuralPMP(BaseAlgorithm):
         du = float((hi - lo).max()) / 2
         dl = (pb.running_cost(sub, hi.expand_as(zero)) - pb.running_cost(sub, zero)).abs().mean()
         relevance = torch.where(fu > 1e-12, dl / (fu * du).clamp_min(1e-12), torch.zeros_like(fu))
-        p_scale = torch.maximum(rms_g, relevance)
+        # costate = ∂J/∂q: zero-control cost over the state scale, or the control relevance
+        value_grad = cost_zero / q_scale
+        p_scale = torch.maximum(torch.minimum(rms_g, value_grad), relevance)
         p_scale = p_scale.clamp_min(1e-3 * float(p_scale.max()) + 1e-12)
         self.policy.set_scales(q_shift, q_scale, p_scale)
+        # output scale of the Hamiltonian nets: spread of h over (rollout q, p ~ N(0, p_scale²))
+        p_probe = p_scale * torch.randn(sub.shape[0], pb.state_dim, dtype=sub.dtype)
+        h_probe = self._split(self._targets(sub, p_probe))["h"]
+        h_scale = float(h_probe.std().clamp_min(1e-8))
+        f0 = pb.dynamics(sub, zero).detach()
+        l0 = pb.running_cost(sub, zero).detach()
+        for net in (self.policy.hamiltonian, self.policy.decoder_hamiltonian):
+            net.h_scale.fill_(h_scale)
+            if hasattr(net, "drift_scale"):
+                net.drift_scale.copy_(f0.std(0).clamp_min(1e-3 * float(f0.std(0).max()) + 1e-12))
+                net.input_scale.copy_(fu.clamp_min(1e-3 * float(fu.max()) + 1e-12))
+                net.cost_scale.fill_(
+                    float(l0.std().clamp_min(1e-3 * float(l0.abs().mean()) + 1e-8))
+                )
         return int(qs.shape[0] * pb.substeps * 4)
 
     # ------------------------------------------------------------------ losses
@@ -722,9 +773,16 @@ class NeuralPMP(BaseAlgorithm):
         q, p = q[ok], p[ok]
         if q.shape[0] == 0:
             return 0
+        if self.probe_costates:
+            # probe tuples: the same states with costates spread over 3 decades of the p
+            # scale, so that û spans the control box and the replay covers h around the flow
+            h = self.policy.hamiltonian
+            mag = _log_uniform((q.shape[0], 1), q.dtype)
+            probe = 3.0 * h.p_scale * mag * (torch.rand_like(p) * 2 - 1)
+            q, p = torch.cat([q, q]), torch.cat([p, probe])
         items = self._targets(q, p)
         if self._memory is None:
-            self._memory = items
+            self._memory = items[-self.buffer_size :]
         else:
             self._memory = torch.cat([self._memory, items])[-self.buffer_size :]
         return int(q.shape[0])
@@ -734,10 +792,13 @@ class NeuralPMP(BaseAlgorithm):
         if not self.normalize:
             one = torch.ones((), dtype=torch.float64)
             return {"h": one, "f": one, "hq": one}
+        f_std, hq_std = mem["f"].std(0), mem["hq"].std(0)
         return {
             "h": mem["h"].std().clamp_min(1e-8),
-            "f": mem["f"].std(0).clamp_min(1e-8),
-            "hq": mem["hq"].std(0).clamp_min(1e-8),
+            # components that never vary (e.g. ∂h/∂x of a cart position) get the floor of
+            # the others, not a division by ~0
+            "f": f_std.clamp_min(1e-3 * float(f_std.max()) + 1e-12),
+            "hq": hq_std.clamp_min(1e-3 * float(hq_std.max()) + 1e-12),
         }
 
     def _hamiltonian_matching(
@@ -749,79 +810,164 @@ class NeuralPMP(BaseAlgorithm):
         b = self._split(self._memory[idx])
         s = self._target_scales()
         h_pred = net(b["q"], b["p"])
-        value = self._loss(h_pred / s["h"], b["h"] / s["h"])
+        if self.normalize:
+            # per-sample weights: residuals of h and ∂h/∂q scale with |p|; weigh every
+            # decade of costates alike
+            size_p = (b["p"] / net.p_scale).norm(dim=-1, keepdim=True)
+            w = 1.0 / (size_p + 0.01)
+        else:
+            w = torch.ones_like(h_pred)[:, None]
+        value = self._loss(w[:, 0] * h_pred / s["h"], w[:, 0] * b["h"] / s["h"])
         residual = (h_pred - b["h"]).abs().mean().detach()
         if gradient_weight > 0:
             h_q, h_p = net.gradients(b["q"], b["p"])
             grad = self._loss(h_p / s["f"], b["f"] / s["f"]) + self._loss(
-                h_q / s["hq"], b["hq"] / s["hq"]
+                w * h_q / s["hq"], w * b["hq"] / s["hq"]
             )
         else:
             grad = torch.zeros((), dtype=h_pred.dtype)
+        if hasattr(net, "parts") and gradient_weight > 0:
+            # the structured net also matches the tuple itself: a(q) + B(q)û = f(q, û) and
+            # l₀(q) + Rû² = l(q, û) (linear in B, which removes the B = 0 saddle of the
+            # gradient loss, where the net's own minimiser and hence ∂(Bu)/∂B vanish)
+            a, b_mat, l0 = net.parts(b["q"])
+            f_hat = a + torch.einsum("bnm,bm->bn", b_mat, b["u"])
+            l_hat = l0 + (net.control_weights * b["u"] * b["u"]).sum(-1)
+            s_l = self._memory[:, 3 * self._problem.state_dim + self._problem.control_dim]
+            s_l = s_l.std().clamp_min(1e-8)
+            grad = grad + self._loss(f_hat / s["f"], b["f"] / s["f"])
+            grad = grad + self._loss(l_hat / s_l, b["l"] / s_l)
         return value, grad, residual
 
-    def _cost_along_flow(self):
-        """``c(q, p) = l(q, u*(q, p))``: the black-box running cost along a learned flow."""
+    def _cost_along_flow(self, net=None):
+        """``c(q, p) = l(q, u)``: the black-box running cost along a learned flow, at the
+        control the flow applies (the structured net's own minimiser, else ``u*(q, p)``)."""
         pb = self._problem
+        if net is not None and hasattr(net, "control"):
+
+            def model_cost(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+                return pb.running_cost(q, net.control(q, p))
+
+            return model_cost
 
         def cost(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
             return pb.running_cost(q, pb.optimal_control(q, p).to(q.dtype))
 
         return cost
 
-    def _predicted_cost(self, net, q0, p0, create_graph: bool):
-        """``Ĵ = ∫ l(q̂, u*(q̂, p̂)) dt + g(q̂_T)`` along the flow of ``net``: ``([B], flow)``."""
+    def _predicted_cost(self, net, q0, p0, create_graph: bool, k0: int = 0):
+        """Cost-to-go from ``t_{k0}`` predicted along the flow of ``net``:
+        ``Ĵ = ∫ l(q̂, u*(q̂, p̂)) dt + g(q̂_T)`` (black-box ``l``, ``g`` at the model's
+        states). Returns ``(Ĵ [B], flow)``."""
+        grid = self._grid[k0:]
         fl = hamiltonian_flow(
             net,
             q0,
             p0,
-            self._grid,
+            grid,
             create_graph=create_graph,
-            running_cost=self._cost_along_flow(),
+            running_cost=self._cost_along_flow(net),
             substeps=self.substeps,
             **self._solver_kwargs(),
         )
         total = fl.cost[:, -1] + self._problem.terminal_cost(fl.q[:, -1])
-        self._cost_queries += int(q0.shape[0]) * (self._problem.num_steps * 4 * self.substeps + 1)
+        steps = len(grid) - 1
+        self._cost_queries += int(q0.shape[0]) * (steps * 4 * self.substeps + 1)
         return total, fl
 
-    # ------------------------------------------------------------------ phase 1
-    def _cost_search(self, states: torch.Tensor) -> int:
-        """Multi-start shooting: a cross-entropy search of ``p0`` that minimises the cost
-        predicted along the learned flow; the best costates become distillation targets
-        of ``P_φ`` and their flows go into the replay memory."""
-        pol = self.policy
-        h = pol.hamiltonian
+    def _shooting(
+        self,
+        net,
+        states: torch.Tensor,
+        inits: list[torch.Tensor],
+        k0: int = 0,
+        rounds: int = 5,
+        samples: int = 48,
+        std: float = 0.3,
+        uniform: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Multi-start shooting: cross-entropy search of the costate at ``t_{k0}`` that
+        minimises the predicted cost-to-go; ``inits`` are candidate costates ``[B, n]``
+        (e.g. ``P_φ(q)``); ``uniform`` adds uniform draws over ``±3·p_scale`` in the first
+        round. Returns ``(best p [B, n], best Ĵ [B])``."""
+        scale = net.p_scale
         b, n = states.shape
-        scale = h.p_scale
-        k = self.search_samples
+        best_p = best_j = None
         with torch.no_grad():
-            current = pol.adjoint(states)
-            best_p = current.clone()
-            best_j, _ = self._predicted_cost(h, states, current, create_graph=False)
-            best_j = torch.where(torch.isfinite(best_j), best_j, torch.full_like(best_j, math.inf))
-            std = 0.5 * scale.expand(b, n)
-            for r in range(self.search_rounds):
-                noise = torch.randn(b, k, n, dtype=states.dtype)
-                cand = best_p[:, None] + std[:, None] * noise
-                if r == 0:  # half of the first round: uniform over the bounded costate box
-                    uni = (torch.rand(b, k // 2, n, dtype=states.dtype) * 2 - 1) * 3.0 * scale
-                    cand = torch.cat([cand[:, : k - k // 2], uni], 1)
+            for cand in inits:
+                jj, _ = self._predicted_cost(net, states, cand, False, k0)
+                jj = torch.where(torch.isfinite(jj), jj, torch.full_like(jj, math.inf))
+                if best_j is None:
+                    best_p, best_j = cand.clone(), jj
+                else:
+                    better = jj < best_j
+                    best_p = torch.where(better[:, None], cand, best_p)
+                    best_j = torch.where(better, jj, best_j)
+            sig = std * scale.expand(b, n)
+            for r in range(rounds):
+                noise = torch.randn(b, samples, n, dtype=states.dtype)
+                if r == 0:  # multi-scale cloud: magnitudes log-uniform over 3 decades
+                    noise = noise * _log_uniform((b, samples, 1), states.dtype)
+                cand = best_p[:, None] + sig[:, None] * noise
+                if r == 0 and uniform:
+                    uni = torch.rand(b, samples // 2, n, dtype=states.dtype) * 2 - 1
+                    uni = uni * 3.0 * scale * _log_uniform((b, samples // 2, 1), states.dtype)
+                    cand = torch.cat([cand[:, : samples - samples // 2], uni], 1)
                 cand = torch.maximum(torch.minimum(cand, 3.0 * scale), -3.0 * scale)
-                qq = states[:, None].expand(-1, k, -1).reshape(-1, n)
-                jj, _ = self._predicted_cost(h, qq, cand.reshape(-1, n), create_graph=False)
-                jj = torch.where(torch.isfinite(jj), jj, torch.full_like(jj, math.inf)).reshape(
-                    b, k
-                )
-                top = jj.topk(max(2, k // 8), dim=1, largest=False)
+                qq = states[:, None].expand(-1, samples, -1).reshape(-1, n)
+                jj, _ = self._predicted_cost(net, qq, cand.reshape(-1, n), False, k0)
+                jj = torch.where(torch.isfinite(jj), jj, torch.full_like(jj, math.inf))
+                jj = jj.reshape(b, samples)
+                top = jj.topk(max(2, samples // 8), dim=1, largest=False)
                 elite = torch.gather(cand, 1, top.indices[..., None].expand(-1, -1, n))
                 better = top.values[:, 0] < best_j
                 best_p = torch.where(better[:, None], elite[:, 0], best_p)
                 best_j = torch.where(better, top.values[:, 0], best_j)
-                std = (elite.std(1) * 0.7).clamp_min(0.01 * scale)
-            _, fl = self._predicted_cost(h, states, best_p, create_graph=False)
-        self._search_states, self._search_costates = states.clone(), best_p.clone()
-        return self._push(fl.q, fl.p)
+                sig = (elite.std(1) * 0.5).clamp_min(1e-3 * scale)
+        return best_p, best_j
+
+    # ------------------------------------------------------------------ phase 1
+    def _cost_search(self) -> int:
+        """Multi-start shooting on the learned flow (ours).
+
+        For the next ``search_states`` pool states (cyclically), a cross-entropy search over
+        ``p0`` (candidates: the stored costate, ``P_φ(q0)``, Gaussian clouds around the best
+        and, in the first round, uniform draws over the bounded costate box ``±3·p_scale``)
+        minimises the cost predicted along the model's own flow,
+        ``Ĵ = ∫ l(q̂, u*(q̂, p̂)) dt + g(q̂_T)``. The winners go into a costate table (the
+        distillation targets of ``P_φ`` and ``P(q, t)``); their flows into the replay memory.
+        """
+        pol = self.policy
+        h = pol.hamiltonian
+        n = self._problem.state_dim
+        size = self._pool.shape[0]
+        if getattr(self, "_table_p", None) is None:
+            self._table_p = torch.zeros(size, n, dtype=torch.float64)
+            self._table_valid = torch.zeros(size, dtype=torch.bool)
+            self._search_cursor = 0
+        start = self._search_cursor
+        idx = torch.arange(start, start + self.search_states) % size
+        self._search_cursor = int((start + self.search_states) % size)
+        states = self._pool[idx]
+        with torch.no_grad():
+            inits = [pol.adjoint(states)]
+            if bool(self._table_valid[idx].any()):
+                inits.append(
+                    torch.where(self._table_valid[idx, None], self._table_p[idx], inits[0])
+                )
+        best_p, best_j = self._shooting(
+            h, states, inits, 0, self.search_rounds, self.search_samples, 0.3, True
+        )
+        self._table_p[idx] = best_p
+        self._table_valid[idx] = torch.isfinite(best_j)
+        return 0
+
+    def _table_batch(self, size: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+        valid = torch.nonzero(getattr(self, "_table_valid", torch.zeros(0, dtype=torch.bool)))
+        if valid.numel() == 0:
+            return None
+        pick = valid[torch.randint(0, valid.shape[0], (size,)), 0]
+        return self._pool[pick], self._table_p[pick]
 
     def _forward_iteration(self) -> int:
         pol = self.policy
@@ -834,74 +980,94 @@ class NeuralPMP(BaseAlgorithm):
         queries = 0
         logs: dict[str, float] = {}
         in_warmup = it < self.warmup_iterations
+        kw = {"substeps": self.substeps, **self._solver_kwargs()}
 
         if (
             self.cost_search
             and not in_warmup
             and ((it - self.warmup_iterations) % self.search_interval == 0)
         ):
-            sub = self._pool[torch.randperm(self._pool.shape[0])[: self.search_states]]
-            queries += self._cost_search(sub)
+            self._cost_search()
+        table = self._table_batch(self.batch_size) if self.cost_search else None
 
-        # data flow (exploration around P_φ and the searched costates) -> replay memory
+        # data flows (P_φ's own flow, exploration around P_φ and the searched costates),
+        # batched into one flow -> replay memory
+        need_graph = self.cost_weight > 0 or self.alpha2 > 0 or self.joint
+        nodes_q = nodes_p = clean_q = clean_p = None
         if self.exploration_noise > 0:
             with torch.no_grad():
-                if not in_warmup and getattr(self, "_search_states", None) is not None:
-                    q0e = torch.cat([q0, self._search_states])[: 2 * self.batch_size]
-                    p_base = torch.cat([adj(q0), self._search_costates])[: 2 * self.batch_size]
-                    noise = 0.3 * self.exploration_noise
-                else:
-                    q0e, p_base, noise = q0, adj(q0), self.exploration_noise
-                p0 = p_base + noise * h.p_scale * torch.randn_like(q0e)
-                fl = hamiltonian_flow(
-                    h,
-                    q0e,
-                    p0,
-                    grid,
-                    create_graph=False,
-                    substeps=self.substeps,
-                    **self._solver_kwargs(),
+                b0 = q0.shape[0]
+                parts_q, parts_p, parts_s = [q0, q0], [adj(q0), adj(q0)], [0.0, 1.0]
+                if table is not None:
+                    parts_q += [table[0], table[0]]
+                    parts_p += [table[1], table[1]]
+                    parts_s += [0.0, 0.1]
+                q0e = torch.cat(parts_q)
+                p_base = torch.cat(parts_p)
+                noise = torch.cat(
+                    [
+                        torch.full_like(x, s * self.exploration_noise)
+                        for x, s in zip(parts_q, parts_s)
+                    ]
                 )
-            queries += self._push(fl.q, fl.p)
+                mag = _log_uniform((q0e.shape[0], 1), q0e.dtype) if self.normalize else 1.0
+                p0 = p_base + noise * mag * h.p_scale * torch.randn_like(q0e)
+                fl = hamiltonian_flow(h, q0e, p0, grid, create_graph=False, **kw)
+            queries += self._push(fl.q[b0:], fl.p[b0:])
+            clean_q, clean_p = fl.q[:b0], fl.p[:b0]
+            if not need_graph or in_warmup:
+                queries += self._push(clean_q, clean_p)
+            if table is not None:
+                n_t = table[0].shape[0]
+                nodes_q = fl.q[2 * b0 : 2 * b0 + n_t]
+                nodes_p = fl.p[2 * b0 : 2 * b0 + n_t]
 
         # P_φ step (through the flow of the frozen h_θ unless joint)
         if not in_warmup:
             for prm in h.parameters():
                 prm.requires_grad_(self.joint)
             terms: dict[str, torch.Tensor] = {}
+            if table is not None and nodes_q is not None:
+                # distillation steps (cheap regressions, no flow)
+                scale = h.p_scale
+                dq = nodes_q.reshape(-1, pb.state_dim)
+                dp = nodes_p.reshape(-1, pb.state_dim)
+                dt_frac = (grid / float(pb.horizon)).repeat(nodes_q.shape[0])
+                for _ in range(self.distill_steps - 1):
+                    sub = torch.randint(0, dq.shape[0], (256,))
+                    d_loss = self._loss(adj(table[0]) / scale, table[1] / scale) + self._loss(
+                        pol.time_adjoint(dq[sub], dt_frac[sub]) / scale, dp[sub] / scale
+                    )
+                    pol.optimizer_adjoint.zero_grad()
+                    d_loss.backward()
+                    pol.optimizer_adjoint.step()
             p0 = adj(q0)
             if self.cost_weight > 0:
                 jpred, fl = self._predicted_cost(h, q0, p0, create_graph=True)
                 terms["predicted_cost"] = jpred.mean()
+                q_nodes, p_nodes = fl.q, fl.p
+            elif need_graph or clean_q is None:
+                fl = hamiltonian_flow(h, q0, p0, grid, create_graph=need_graph, **kw)
+                q_nodes, p_nodes = fl.q, fl.p
             else:
-                fl = hamiltonian_flow(
-                    h,
-                    q0,
-                    p0,
-                    grid,
-                    create_graph=self.alpha2 > 0 or self.joint,
-                    substeps=self.substeps,
-                    **self._solver_kwargs(),
-                )
-            q_nodes, p_nodes = fl.q, fl.p
+                q_nodes, p_nodes = clean_q, clean_p
             self._check_finite(
                 "the learned flow (q̂, p̂)", torch.cat([q_nodes, p_nodes], -1), "forward"
             )
             q_t, p_t = q_nodes[:, -1], p_nodes[:, -1]
             terms["adjoint_prior"] = self._loss(p0, pb.terminal_cost_grad(q0).detach())
             terms["terminal"] = self._loss(p_t, pb.terminal_cost_grad(q_t))
-            if self.cost_search and getattr(self, "_search_states", None) is not None:
-                scale = h.p_scale
-                terms["distill"] = self._loss(
-                    adj(self._search_states) / scale, self._search_costates / scale
-                )
-            # the time-conditioned adjoint net P(q, t): distilled from the flow nodes
-            tq = q_nodes.detach().reshape(-1, pb.state_dim)
-            tp = p_nodes.detach().reshape(-1, pb.state_dim)
-            t_frac = (grid / float(pb.horizon)).repeat(q_nodes.shape[0])
-            terms["time_adjoint"] = self._loss(
-                pol.time_adjoint(tq, t_frac) / h.p_scale, tp / h.p_scale
-            )
+            scale = h.p_scale
+            # the time-conditioned adjoint net P(q, t): distilled from flow nodes (the
+            # searched extremals when there are any, else the flow of P_φ)
+            src_q = nodes_q if nodes_q is not None else q_nodes
+            src_p = nodes_p if nodes_p is not None else p_nodes
+            tq = src_q.detach().reshape(-1, pb.state_dim)
+            tp = src_p.detach().reshape(-1, pb.state_dim)
+            t_frac = (grid / float(pb.horizon)).repeat(src_q.shape[0])
+            if table is not None:
+                terms["distill"] = self._loss(adj(table[0]) / scale, table[1] / scale)
+            terms["time_adjoint"] = self._loss(pol.time_adjoint(tq, t_frac) / scale, tp / scale)
             loss_p = (
                 self.alpha1 * terms["adjoint_prior"]
                 + self.alpha2 * terms["terminal"]
@@ -916,8 +1082,7 @@ class NeuralPMP(BaseAlgorithm):
             pol.optimizer_adjoint.zero_grad()
             if self.joint:
                 pol.optimizer_hamiltonian.zero_grad()
-            if loss_p.requires_grad:
-                loss_p.backward()
+            loss_p.backward()
             pol.optimizer_adjoint.step()
             if self.joint:
                 pol.optimizer_hamiltonian.step()
@@ -925,7 +1090,8 @@ class NeuralPMP(BaseAlgorithm):
                 prm.requires_grad_(True)
             for name, value in terms.items():
                 logs[f"train/loss_{name}"] = float(value.detach())
-            queries += self._push(q_nodes, p_nodes)
+            if self.exploration_noise == 0 or need_graph:
+                queries += self._push(q_nodes, p_nodes)
 
         # h_θ steps on the replay memory
         if self._memory is not None and not self.joint:
@@ -1007,7 +1173,8 @@ class NeuralPMP(BaseAlgorithm):
         loss.backward()
         pol.optimizer_backward.step()
         for name, value in terms.items():
-            self.logger.record_mean(f"train/loss_{name}", float(value))
+            key = "train/kl" if name == "kl" else f"train/loss_{name}"
+            self.logger.record_mean(key, float(value.detach()))
         return int(x.shape[0])
 
     # ------------------------------------------------------------------ evaluation
@@ -1275,14 +1442,37 @@ class NeuralPMP(BaseAlgorithm):
                 )
                 self._predict_warned = True
         q_obs = torch.as_tensor(obs[:, :n], dtype=torch.float64)
+        q_hat = torch.as_tensor(st[:, 1 : 1 + n]).clone()
+        p_hat = torch.as_tensor(st[:, 1 + n :]).clone()
+        start_t = torch.as_tensor(start)
+        mode = self.control_mode
+        if mode.startswith("shooting_"):
+            mode = mode[len("shooting_") :]
+            if bool(start_t.any()):
+                rows = start_t
+                h = self.policy.acting_hamiltonian
+                with torch.no_grad():
+                    init = self.policy.initial_costate(q_obs[rows], deterministic, self._grid)
+                best_p, _ = self._shooting(
+                    h,
+                    q_obs[rows],
+                    [init],
+                    0,
+                    self.act_search_rounds,
+                    self.act_search_samples,
+                    0.3,
+                    True,
+                )
+                q_hat[rows], p_hat[rows] = q_obs[rows], best_p
+                start_t = torch.zeros_like(start_t)
         u, q_next, p_next = self.policy.control_step(
             pb,
             q_obs,
             torch.as_tensor(k),
-            torch.as_tensor(st[:, 1 : 1 + n]),
-            torch.as_tensor(st[:, 1 + n :]),
-            torch.as_tensor(start),
-            self.control_mode,
+            q_hat,
+            p_hat,
+            start_t,
+            mode,
             deterministic=deterministic,
             solver={**self._solver_kwargs(), "substeps": 1},
         )

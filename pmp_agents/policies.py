@@ -16,7 +16,13 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 
 from pmp_agents.flows import hamiltonian_flow
-from pmp_agents.nets import AdjointNet, HamiltonianDecoder, HamiltonianEncoder, HamiltonianNet
+from pmp_agents.nets import (
+    AdjointNet,
+    ControlAffineHamiltonianNet,
+    HamiltonianDecoder,
+    HamiltonianEncoder,
+    HamiltonianNet,
+)
 
 __all__ = ["HamiltonianPolicy", "PAPER_ARCHITECTURES", "default_architecture"]
 
@@ -60,7 +66,11 @@ _ARCH_KEYS = (
     "encoder_mean_hidden",
     "encoder_logvar_hidden",
     "activation",
+    "hamiltonian_structure",
 )
+
+#: valid ``hamiltonian_structure`` values
+HAMILTONIAN_STRUCTURES = ("mlp", "control_affine")
 
 
 def default_architecture(problem: Any) -> dict[str, Any]:
@@ -73,7 +83,7 @@ def default_architecture(problem: Any) -> dict[str, Any]:
         arch = PAPER_ARCHITECTURES["CartPoleProblem"]
     else:
         arch = PAPER_ARCHITECTURES["PendulumProblem"]
-    return {**arch, "activation": "tanh"}
+    return {**arch, "activation": "tanh", "hamiltonian_structure": "mlp"}
 
 
 class HamiltonianPolicy(BasePolicy):
@@ -111,6 +121,8 @@ class HamiltonianPolicy(BasePolicy):
         encoder_mean_hidden: Sequence[int] = (8,),
         encoder_logvar_hidden: Sequence[int] = (8,),
         activation: str = "tanh",
+        hamiltonian_structure: str = "mlp",
+        control_weights: Sequence[float] | None = None,
         **unused: Any,
     ) -> None:
         super().__init__(observation_space, action_space)
@@ -120,14 +132,38 @@ class HamiltonianPolicy(BasePolicy):
             )
         n = int(state_dim if state_dim is not None else observation_space.shape[0])
         self.state_dim = n
-        self.hamiltonian = HamiltonianNet(n, hamiltonian_hidden, activation)
+        if hamiltonian_structure not in HAMILTONIAN_STRUCTURES:
+            raise ValueError(
+                f"unknown hamiltonian_structure {hamiltonian_structure!r}; valid: "
+                f"{', '.join(HAMILTONIAN_STRUCTURES)}."
+            )
+        if hamiltonian_structure == "control_affine" and control_weights is None:
+            raise ValueError(
+                "hamiltonian_structure='control_affine' needs the problem's control_weights "
+                "(a control-affine problem with quadratic control cost); use 'mlp' otherwise."
+            )
+
+        def make_h():
+            if hamiltonian_structure == "mlp":
+                return HamiltonianNet(n, hamiltonian_hidden, activation)
+            return ControlAffineHamiltonianNet(
+                n,
+                action_space.shape[0],
+                hamiltonian_hidden,
+                activation,
+                control_weights,
+                action_space.low.astype(float).tolist(),
+                action_space.high.astype(float).tolist(),
+            )
+
+        self.hamiltonian = make_h()
         self.adjoint = AdjointNet(n, adjoint_hidden, activation)
         self.time_adjoint = AdjointNet(n, adjoint_hidden, activation, time_input=True)
         self.encoder = HamiltonianEncoder(
             n, latent_dim, encoder_shared, encoder_mean_hidden, encoder_logvar_hidden, activation
         )
         self.decoder = HamiltonianDecoder(n, latent_dim, decoder_hidden, activation)
-        self.decoder_hamiltonian = HamiltonianNet(n, hamiltonian_hidden, activation)
+        self.decoder_hamiltonian = make_h()
         self.arch = {
             "hamiltonian_hidden": tuple(hamiltonian_hidden),
             "adjoint_hidden": tuple(adjoint_hidden),
@@ -137,6 +173,8 @@ class HamiltonianPolicy(BasePolicy):
             "encoder_mean_hidden": tuple(encoder_mean_hidden),
             "encoder_logvar_hidden": tuple(encoder_logvar_hidden),
             "activation": activation,
+            "hamiltonian_structure": hamiltonian_structure,
+            "control_weights": None if control_weights is None else list(control_weights),
         }
         # set by the algorithm: the acting Hamiltonian ("phase1" -> h_θ, "phase2" -> h_λ)
         self.use_decoder_hamiltonian = False

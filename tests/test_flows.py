@@ -1,0 +1,156 @@
+"""The Hamiltonian flow integrator (pmp_agents.flows) and the nets' analytic gradients."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from pmp_agents.flows import (
+    GRADIENT_METHODS,
+    ODE_METHODS,
+    SOLVERS,
+    hamiltonian_flow,
+    hamiltonian_vector_field,
+    validate_solver,
+)
+from pmp_agents.nets import ControlAffineHamiltonianNet, HamiltonianNet
+
+torch.set_default_dtype(torch.float64)
+
+
+def pendulum_h(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """A known Hamiltonian: h = p²/2 + (1 − cos q) (nonlinear pendulum)."""
+    return 0.5 * (p * p).sum(-1) + (1.0 - torch.cos(q)).sum(-1)
+
+
+@pytest.mark.parametrize("solver,method", [("rk4", None), ("odeint", "dopri5"), ("odeint", "rk4")])
+def test_flow_conserves_hamiltonian(solver, method):
+    q0 = torch.tensor([[0.3], [1.0], [-2.0]])
+    p0 = torch.tensor([[0.0], [0.5], [1.0]])
+    times = torch.linspace(0.0, 3.0, 31)
+    fl = hamiltonian_flow(
+        pendulum_h, q0, p0, times, solver=solver, method=method, substeps=4, create_graph=False
+    )
+    h = pendulum_h(fl.q.reshape(-1, 1), fl.p.reshape(-1, 1)).reshape(3, -1)
+    assert fl.q.shape == (3, 31, 1) and fl.p.shape == (3, 31, 1)
+    tol = 1e-5 if method == "dopri5" else 1e-7  # dopri5: rtol 1e-6 (adaptive)
+    assert (h - h[:, :1]).abs().max() < tol
+    # and it really moves
+    assert (fl.q[:, -1] - q0).abs().min() > 1e-2
+
+
+def test_linear_quadratic_flow_matches_closed_form():
+    """h = a q p − b p²/2 + c q²/2 gives d(q, p)/dt = M (q, p): exp(M t) is exact."""
+    a, b, c = 0.7, 1.5, 2.0
+
+    def h(q, p):
+        return (a * q * p - 0.5 * b * p * p + 0.5 * c * q * q).sum(-1)
+
+    mat = torch.tensor([[a, -b], [-c, -a]])
+    x0 = torch.tensor([[1.0, -0.3], [-0.5, 0.8]])
+    times = torch.linspace(0.0, 1.0, 21)
+    fl = hamiltonian_flow(h, x0[:, :1], x0[:, 1:], times, substeps=2, gradient="autograd")
+    for j, t in enumerate(times.tolist()):
+        exact = x0 @ torch.linalg.matrix_exp(mat * t).T
+        assert torch.allclose(fl.q[:, j], exact[:, :1], atol=1e-7)
+        assert torch.allclose(fl.p[:, j], exact[:, 1:], atol=1e-7)
+
+
+def test_forward_then_backward_returns_start():
+    torch.manual_seed(0)
+    net = HamiltonianNet(2, (8, 16)).double()
+    q0, p0 = torch.randn(5, 2), torch.randn(5, 2)
+    times = torch.linspace(0.0, 1.0, 11)
+    fwd = hamiltonian_flow(net, q0, p0, times, substeps=4, create_graph=False)
+    back = hamiltonian_flow(
+        net, fwd.q[:, -1], fwd.p[:, -1], times.flip(0), substeps=4, create_graph=False
+    )
+    assert torch.allclose(back.q[:, -1], q0, atol=1e-8)
+    assert torch.allclose(back.p[:, -1], p0, atol=1e-8)
+
+
+def test_running_cost_is_integrated():
+    # q̇ = p = 1 constant, q(0) = 0 -> ∫_0^1 q dt = 1/2
+    def h(q, p):
+        return 0.5 * (p * p).sum(-1)
+
+    fl = hamiltonian_flow(
+        h,
+        torch.zeros(1, 1),
+        torch.ones(1, 1),
+        [0.0, 0.5, 1.0],
+        running_cost=lambda q, p: q[:, 0],
+        create_graph=False,
+    )
+    assert fl.cost.shape == (1, 3)
+    assert abs(float(fl.cost[0, -1]) - 0.5) < 1e-12
+
+
+def test_analytic_gradients_equal_autograd():
+    torch.manual_seed(1)
+    nets = [
+        HamiltonianNet(3, (8, 16, 32)).double(),
+        HamiltonianNet(2, (8,), activation="softplus").double(),
+        ControlAffineHamiltonianNet(
+            4, 1, (16, 16), control_weights=(0.5,), control_low=(-1.0,), control_high=(1.0,)
+        ).double(),
+    ]
+    for net in nets:
+        n = net.state_dim
+        net.set_scales(torch.randn(n), torch.rand(n) + 0.5, torch.rand(n) + 0.5)
+        q, p = torch.randn(7, n), 3 * torch.randn(7, n)
+        x = torch.cat([q, p], 1).requires_grad_(True)
+        (g,) = torch.autograd.grad(net(x[:, :n], x[:, n:]).sum(), x)
+        h_q, h_p = net.gradients(q, p)
+        assert torch.allclose(h_q, g[:, :n], atol=1e-12)
+        assert torch.allclose(h_p, g[:, n:], atol=1e-12)
+        vq, vp = hamiltonian_vector_field(net, q, p, create_graph=False, gradient="autograd")
+        wq, wp = hamiltonian_vector_field(net, q, p, create_graph=False, gradient="analytic")
+        assert torch.allclose(vq, wq, atol=1e-12) and torch.allclose(vp, wp, atol=1e-12)
+
+
+def test_flow_gradient_gradcheck_and_adjoint_agree():
+    torch.manual_seed(2)
+    net = HamiltonianNet(1, (6,)).double()
+    times = torch.linspace(0.0, 0.5, 3)
+
+    def end_state(q0, p0):
+        fl = hamiltonian_flow(net, q0, p0, times, substeps=2)
+        return torch.cat([fl.q[:, -1], fl.p[:, -1]], 1)
+
+    q0 = torch.randn(2, 1, requires_grad=True)
+    p0 = torch.randn(2, 1, requires_grad=True)
+    assert torch.autograd.gradcheck(end_state, (q0, p0))
+    # RK4 direct backprop vs torchdiffeq's adjoint: same parameter gradient
+    grads = []
+    for solver, method in (("rk4", None), ("odeint_adjoint", "rk4")):
+        net.zero_grad()
+        fl = hamiltonian_flow(
+            net, q0.detach(), p0.detach(), times, solver=solver, method=method, substeps=8
+        )
+        (fl.q[:, -1].sum() + fl.p[:, -1].sum()).backward()
+        # (the last bias of h never moves the flow: its gradient is None or 0)
+        grads.append(
+            torch.cat(
+                [
+                    torch.zeros(w.numel()) if w.grad is None else w.grad.reshape(-1)
+                    for w in net.parameters()
+                ]
+            )
+        )
+    assert torch.allclose(grads[0], grads[1], atol=1e-6)
+
+
+def test_solver_validation_lists_valid_names():
+    assert "rk4" in SOLVERS and "dopri5" in ODE_METHODS and "auto" in GRADIENT_METHODS
+    with pytest.raises(ValueError, match="valid solvers: rk4, odeint, odeint_adjoint"):
+        validate_solver("euler")
+    with pytest.raises(ValueError, match="valid methods"):
+        validate_solver("odeint", "not_a_method")
+    with pytest.raises(ValueError, match="takes no method"):
+        validate_solver("rk4", "dopri5")
+    with pytest.raises(ValueError, match="strictly monotone"):
+        hamiltonian_flow(pendulum_h, torch.zeros(1, 1), torch.zeros(1, 1), [0.0, 1.0, 0.5])
+    with pytest.raises(ValueError, match="unknown gradient method"):
+        hamiltonian_vector_field(pendulum_h, torch.zeros(1, 1), torch.zeros(1, 1), True, "x")
+    assert validate_solver("odeint") == ("odeint", "dopri5")
