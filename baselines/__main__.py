@@ -131,7 +131,11 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
         f"(max projected gradient {rep['max_projected_grad_norm']:.2e})"
     )
     if args.json:
-        out = {k: v for k, v in rep.items() if not isinstance(v, list) or len(v) <= 32}
+        out = {
+            k: (v.tolist() if isinstance(v, np.ndarray) else v)
+            for k, v in rep.items()
+            if not isinstance(v, np.ndarray) or v.size <= 32
+        }
         out["env"] = args.env
         out["problem"] = problem.config()
         Path(args.json).write_text(json.dumps(out, indent=2, default=str))

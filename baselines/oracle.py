@@ -47,10 +47,13 @@ class OracleResult:
     :ivar total_cost: their cost ``J`` ``[B]`` (float64), equal to ``rollout.total_cost``.
     :ivar rollout: the :class:`~pmp_agents.envs.Rollout` of ``controls`` (no graph).
     :ivar report: convergence report: ``iterations``, ``wall_s``, ``restarts`` (names of the
-        initial guesses), ``restart_costs [R][B]`` final cost per restart and state,
-        ``best_restart [B]``, ``projected_grad_norm [B]`` (∞-norm of the KKT residual of the
-        kept solution), ``converged [B]`` flags, ``n_converged``, ``mean_cost`` and the
-        settings used.
+        initial guesses), ``restart_mean_costs [R]``, and per state (numpy arrays):
+        ``restart_costs [R, B]`` final cost per restart and state,
+        ``best_restart [B]``, ``zero_control_kept`` (states where holding the box centre
+        beat every restart, so it was kept: the oracle is never worse than zero control),
+        ``projected_grad_norm [B]`` (∞-norm of the KKT residual of the
+        kept solution), ``converged [B]`` (that residual < ``max(gtol, 1e-5)``),
+        ``n_converged``, ``mean_cost``, ``objective_evaluations`` and the settings used.
     """
 
     controls: torch.Tensor
@@ -104,6 +107,8 @@ MAX_BACKTRACKS = 30
 MAX_STEP_Z = 1.0
 #: a state stops after this many consecutive iterations without progress
 STALL_ITERS = 5
+#: ``report['converged']`` flags states whose KKT residual is below this (or gtol if larger)
+CONVERGED_KKT = 1e-5
 
 
 def _settings_for(problem: ControlProblem) -> dict[str, Any]:
@@ -500,7 +505,8 @@ def solve_oracle(
     low, high = _box(problem)
     centre, half = 0.5 * (low + high), 0.5 * (high - low)
     u0 = torch.cat(guesses, 0)  # [R·B, N, m]
-    ratio = ((u0 - centre) / half).clamp(-1.0, 1.0)
+    # strictly inside: on the bound itself sin'(z) = 0 and L-BFGS could never leave it
+    ratio = ((u0 - centre) / half).clamp(-0.999, 0.999)
     z0 = torch.asin(ratio).reshape(u0.shape[0], -1)
     obj = _Objective(problem, q0.repeat(n_restarts, 1))
     z, cost, kkt, n_iter = _batched_lbfgs(obj, z0, iters, gtol, ftol, verbose=verbose, log=print)
@@ -510,23 +516,32 @@ def solve_oracle(
     controls_all = obj.controls(z).reshape(n_restarts, b, problem.num_steps, problem.control_dim)
     arange = torch.arange(b)
     controls = controls_all[best, arange].clone()
+    best_kkt = kkt[best, arange]
+    # safeguard: never worse than the box centre (zero control) held throughout
+    centre_u = initial_controls(problem, q0, "zero", rng)
+    with torch.no_grad():
+        centre_cost = rollout(problem, q0, controls=centre_u, compute_eval=False).total_cost
+    use_centre = centre_cost < cost[best, arange]
+    if bool(use_centre.any()):
+        controls[use_centre] = centre_u[use_centre]
+        best_kkt = torch.where(use_centre, torch.full_like(best_kkt, float("nan")), best_kkt)
     with torch.no_grad():
         result = rollout(problem, q0, controls=controls)
     total = result.total_cost.detach()
-    best_kkt = kkt[best, arange]
-    converged = best_kkt < max(gtol, 1e-5)
+    converged = best_kkt < max(gtol, CONVERGED_KKT)
     wall = time.perf_counter() - t_start
     report = {
         "iterations": n_iter,
         "max_iters": iters,
         "wall_s": wall,
         "restarts": names,
-        "restart_costs": cost.tolist(),
+        "restart_costs": cost.numpy().copy(),
         "restart_mean_costs": cost.mean(1).tolist(),
-        "best_restart": best.tolist(),
-        "projected_grad_norm": best_kkt.tolist(),
-        "max_projected_grad_norm": float(best_kkt.max()),
-        "converged": converged.tolist(),
+        "best_restart": best.numpy().copy(),
+        "zero_control_kept": int(use_centre.sum()),
+        "projected_grad_norm": best_kkt.numpy().copy(),
+        "max_projected_grad_norm": float(torch.nan_to_num(best_kkt, nan=0.0).max()),
+        "converged": converged.numpy().copy(),
         "n_converged": int(converged.sum()),
         "n_states": b,
         "mean_cost": float(total.mean()),

@@ -140,3 +140,13 @@ def test_mountaincar_long_horizon_beats_its_initial_guesses():
     zero = _zero_cost(problem, q0)
     assert torch.all(res.total_cost <= zero)
     assert float(res.total_cost.mean()) < 0.1 * float(zero.mean())
+
+
+def test_zero_control_safeguard():
+    # a single iteration from a bad constant guess: the centre (zero control) must be kept
+    problem = get_problem("Pendulum-cont")
+    q0 = _states(problem, 4)
+    res = solve_oracle(problem, q0, restarts=["const+"], max_iters=1)
+    zero = _zero_cost(problem, q0)
+    assert torch.all(res.total_cost <= zero + 1e-12)
+    assert res.report["zero_control_kept"] >= 1
