@@ -79,6 +79,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "probe_costates": False,
         "backward_hamiltonian_matching": 0.0,
         "init_decoder_from_phase1": False,
+        "train_decoder_hamiltonian": True,
         "keep_best": False,
         "control_mode": "open_loop",
         "hamiltonian_structure": "mlp",
@@ -106,6 +107,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "probe_costates": True,
         "backward_hamiltonian_matching": 10.0,
         "init_decoder_from_phase1": True,
+        "train_decoder_hamiltonian": False,
         "keep_best": True,
         "control_mode": "shooting_costate_feedback_midpoint",
         "hamiltonian_structure": "auto",
@@ -187,9 +189,14 @@ def _reject_observation_wrappers(env: Any) -> None:
         e = e.env
 
 
-def _log_uniform(shape: tuple[int, ...], dtype: torch.dtype, decades: float = 3.0) -> torch.Tensor:
+def _log_uniform(
+    shape: tuple[int, ...],
+    dtype: torch.dtype,
+    decades: float = 3.0,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """Factors ``10^U(−decades, 0)``: noise magnitudes spread over several scales."""
-    return torch.pow(10.0, -decades * torch.rand(shape, dtype=dtype))
+    return torch.pow(10.0, -decades * torch.rand(shape, dtype=dtype, generator=generator))
 
 
 def _problem_spec(problem: ControlProblem) -> dict[str, Any]:
@@ -277,6 +284,22 @@ class NeuralPMP(BaseAlgorithm):
     :param bounded_replay: drop replay nodes outside 3 scales.
     :param backward_hamiltonian_matching: weight of Hamiltonian matching for ``h_λ``.
     :param init_decoder_from_phase1: start ``h_λ`` as a copy of ``h_θ``.
+    :param train_decoder_hamiltonian: train ``h_λ`` in phase 2 (paper). ``False`` (ours)
+        keeps ``h_λ = h_θ`` and trains only the encoder/decoder: measured, a trained ``h_λ``
+        drifted from the true ``h`` (the VAE loss only ties its two ends) and the true-dynamics
+        J after phase 2 rose from 1.64 to 3.56 on Pendulum.
+    :param probe_costates: also store tuples at the flow's states with costates spread over
+        three decades of the ``p`` scale (ours; ``û`` then spans the control box).
+    :param search_interval: iterations between cost searches (ours).
+    :param search_states: pool states per cost search.
+    :param search_samples: candidates per state and round of the cross-entropy search.
+    :param search_rounds: rounds of the cross-entropy search.
+    :param distill_steps: regression steps of ``P_φ`` / ``P(q, t)`` per iteration.
+    :param act_search_rounds: rounds of the acting-time search (``shooting_*`` modes).
+    :param act_search_samples: candidates per round of the acting-time search.
+    :param hamiltonian_structure: ``"mlp"`` (paper), ``"control_affine"`` (see
+        :class:`~pmp_agents.nets.ControlAffineHamiltonianNet`) or ``"auto"`` (ours:
+        control-affine when the problem declares ``control_weights``).
     :param keep_best: keep the best checkpoint by true J on a fixed train-split batch.
     :param joint: train ``h_θ`` and ``P_φ`` on the sum of all phase-1 terms.
     :param control_mode: one of :data:`CONTROL_MODES` (settable attribute).
@@ -345,6 +368,7 @@ class NeuralPMP(BaseAlgorithm):
         probe_costates: bool | None = None,
         backward_hamiltonian_matching: float | None = None,
         init_decoder_from_phase1: bool | None = None,
+        train_decoder_hamiltonian: bool | None = None,
         keep_best: bool | None = None,
         joint: bool = False,
         control_mode: str | None = None,
@@ -433,6 +457,7 @@ class NeuralPMP(BaseAlgorithm):
             "probe_costates": probe_costates,
             "backward_hamiltonian_matching": backward_hamiltonian_matching,
             "init_decoder_from_phase1": init_decoder_from_phase1,
+            "train_decoder_hamiltonian": train_decoder_hamiltonian,
             "keep_best": keep_best,
             "control_mode": control_mode,
             "hamiltonian_structure": hamiltonian_structure,
@@ -487,6 +512,7 @@ class NeuralPMP(BaseAlgorithm):
         self.distill_steps = int(distill_steps)
         self.act_search_rounds = int(act_search_rounds)
         self.act_search_samples = int(act_search_samples)
+        self.act_search_seed = 0 if seed is None else int(seed)
         self._cost_queries = 0
         self.n_eval_states = int(n_eval_states)
         self._control_mode = "open_loop"
@@ -885,6 +911,7 @@ class NeuralPMP(BaseAlgorithm):
         samples: int = 48,
         std: float = 0.3,
         uniform: bool = True,
+        generator: torch.Generator | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Multi-start shooting: cross-entropy search of the costate at ``t_{k0}`` that
         minimises the predicted cost-to-go; ``inits`` are candidate costates ``[B, n]``
@@ -905,13 +932,17 @@ class NeuralPMP(BaseAlgorithm):
                     best_j = torch.where(better, jj, best_j)
             sig = std * scale.expand(b, n)
             for r in range(rounds):
-                noise = torch.randn(b, samples, n, dtype=states.dtype)
+                noise = torch.randn(b, samples, n, dtype=states.dtype, generator=generator)
                 if r == 0:  # multi-scale cloud: magnitudes log-uniform over 3 decades
-                    noise = noise * _log_uniform((b, samples, 1), states.dtype)
+                    noise = noise * _log_uniform((b, samples, 1), states.dtype, generator=generator)
                 cand = best_p[:, None] + sig[:, None] * noise
                 if r == 0 and uniform:
-                    uni = torch.rand(b, samples // 2, n, dtype=states.dtype) * 2 - 1
-                    uni = uni * 3.0 * scale * _log_uniform((b, samples // 2, 1), states.dtype)
+                    uni = torch.rand(b, samples // 2, n, dtype=states.dtype, generator=generator)
+                    uni = uni * 2 - 1
+                    uni = uni * 3.0 * scale
+                    uni = uni * _log_uniform(
+                        (b, samples // 2, 1), states.dtype, generator=generator
+                    )
                     cand = torch.cat([cand[:, : samples - samples // 2], uni], 1)
                 cand = torch.maximum(torch.minimum(cand, 3.0 * scale), -3.0 * scale)
                 qq = states[:, None].expand(-1, samples, -1).reshape(-1, n)
@@ -1112,7 +1143,9 @@ class NeuralPMP(BaseAlgorithm):
     # ------------------------------------------------------------------ phase 2
     def _prepare_backward(self) -> None:
         pol = self.policy
-        if self.init_decoder_from_phase1 and self._iterations["backward"] == 0:
+        if (self.init_decoder_from_phase1 and self._iterations["backward"] == 0) or not (
+            self.train_decoder_hamiltonian
+        ):
             pol.decoder_hamiltonian.load_state_dict(pol.hamiltonian.state_dict())
         with torch.no_grad():
             p0 = pol.adjoint(self._pool)
@@ -1161,7 +1194,8 @@ class NeuralPMP(BaseAlgorithm):
             "kl": (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean(),
         }
         loss = terms["recon_start"] + terms["recon_end"] + self.beta2 * terms["kl"]
-        if self.backward_hamiltonian_matching > 0 and self._memory is not None:
+        train_h = self.train_decoder_hamiltonian
+        if train_h and self.backward_hamiltonian_matching > 0 and self._memory is not None:
             value, grad, residual = self._hamiltonian_matching(
                 pol.decoder_hamiltonian, self.gradient_matching
             )
@@ -1171,6 +1205,9 @@ class NeuralPMP(BaseAlgorithm):
         self._check_finite("the phase-2 (VAE) loss", loss, "backward")
         pol.optimizer_backward.zero_grad()
         loss.backward()
+        if not train_h:  # h_λ stays the phase-1 Hamiltonian (ours): encoder/decoder only
+            for prm in pol.decoder_hamiltonian.parameters():
+                prm.grad = None
         pol.optimizer_backward.step()
         for name, value in terms.items():
             key = "train/kl" if name == "kl" else f"train/loss_{name}"
@@ -1273,6 +1310,7 @@ class NeuralPMP(BaseAlgorithm):
         total, callback = self._setup_learn(
             estimate, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
+        total_timesteps = total  # what SB3's callbacks (progress bar) read from locals()
         callback.on_training_start(locals(), globals())
         start_steps = self.num_timesteps
         stop = False
@@ -1462,6 +1500,8 @@ class NeuralPMP(BaseAlgorithm):
                     self.act_search_samples,
                     0.3,
                     True,
+                    # a fixed generator: acting is deterministic given the observations
+                    generator=torch.Generator().manual_seed(self.act_search_seed),
                 )
                 q_hat[rows], p_hat[rows] = q_obs[rows], best_p
                 start_t = torch.zeros_like(start_t)
@@ -1506,12 +1546,13 @@ class NeuralPMP(BaseAlgorithm):
         :raises ValueError: for a file that is not a NeuralPMP zip (corrupted, or saved by
             another algorithm), or an env with another problem or ``(T, dt)``.
         """
-        _validate_zip(path)
+        data = _validate_zip(path)
         if isinstance(path, io.BufferedIOBase):
             path.seek(0)
-        if env is not None and not isinstance(env, VecEnv):
-            if isinstance(env, str):
-                env = gym.make(env)
+        if isinstance(env, str):
+            env = gym.make(env)
+        if env is not None and isinstance(data.get("problem_spec"), dict):
+            cls._check_compatible(data["problem_spec"], _problem_spec(_problem_from_env(env)))
         model = super().load(
             path,
             env=env,
@@ -1524,7 +1565,7 @@ class NeuralPMP(BaseAlgorithm):
         return model
 
 
-def _validate_zip(path: Any) -> None:
+def _validate_zip(path: Any) -> dict[str, Any]:
     where = path if isinstance(path, (str, pathlib.Path)) else "<buffer>"
     if isinstance(path, (str, pathlib.Path)):
         p = pathlib.Path(path)
@@ -1561,3 +1602,4 @@ def _validate_zip(path: Any) -> None:
             f"{where!s} was not saved by NeuralPMP (its policy comes from {name}); load it with "
             "the algorithm that saved it."
         )
+    return data

@@ -46,3 +46,12 @@ def test_compare_pendulum_example(tmp_path, capsys):
     assert rows["oracle"].mean_total_cost < rows["zero"].mean_total_cost
     assert (tmp_path / "results.md").exists() and (tmp_path / "Pendulum-cont.png").exists()
     assert "gap vs oracle" in capsys.readouterr().out
+
+
+def test_train_pendulum_example(capsys):
+    result = _load_example("train_pendulum").main(
+        ["--forward-iterations", "8", "--backward-iterations", "2", "--n-test", "20"]
+    )
+    out = capsys.readouterr().out
+    assert "true dynamics" in out and "learned flow" in out
+    assert result["true_J"] > 0 and result["learned_flow_eval_T"] >= 0

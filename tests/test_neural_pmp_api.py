@@ -1,0 +1,233 @@
+"""NeuralPMP's Stable-Baselines3 API: construction, predict, save/load, callbacks, logging."""
+
+from __future__ import annotations
+
+import warnings
+import zipfile
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import (
+    BaseCallback,
+    CheckpointCallback,
+    EvalCallback,
+    StopTrainingOnRewardThreshold,
+)
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+import pmp_agents
+from pmp_agents.neural_pmp import NeuralPMP
+from tests.test_neural_pmp import TINY
+
+
+@pytest.fixture(scope="module")
+def model() -> NeuralPMP:
+    m = NeuralPMP("Pendulum-cont", **TINY)
+    m.learn()
+    return m
+
+
+def test_construction_variants():
+    env = gym.make("Pendulum-cont")
+    for m in (
+        NeuralPMP(env, **TINY),
+        NeuralPMP(policy="HamiltonianPolicy", env=env, **TINY),
+        NeuralPMP("HamiltonianPolicy", "Pendulum-cont", **TINY),
+        NeuralPMP(DummyVecEnv([lambda: gym.make("Pendulum-cont")] * 2), **TINY),
+        pmp_agents.NeuralPMP("CartPole-cont", **TINY),
+    ):
+        assert m.problem.horizon == 1.0 and m.get_env() is not None
+    assert m.problem.state_dim == 4
+
+
+def test_bad_envs_are_rejected_with_clear_errors():
+    with pytest.raises(ValueError, match="unknown env id 'Nope-v0'; valid ids: Pendulum-cont"):
+        NeuralPMP("Nope-v0")
+    with pytest.raises(TypeError, match="no control problem.*missing"):
+        NeuralPMP(gym.make("Pendulum-v1"))
+    venv = VecNormalize(DummyVecEnv([lambda: gym.make("Pendulum-cont")]))
+    with pytest.raises(ValueError, match="VecNormalize"):
+        NeuralPMP(venv)
+    stacked = gym.wrappers.FrameStackObservation(gym.make("Pendulum-cont"), 2)
+    with pytest.raises(ValueError, match="FrameStack"):
+        NeuralPMP(stacked)
+
+    class Half:
+        state_dim = 2
+
+    env = gym.make("Pendulum-cont")
+    env.unwrapped.problem = Half()
+    with pytest.raises(TypeError, match=r"lacks the control-problem members \['control_dim'"):
+        NeuralPMP(env)
+    with pytest.raises(ValueError, match="unknown preset"):
+        NeuralPMP("Pendulum-cont", preset="nope")
+    with pytest.raises(ValueError, match="valid solvers"):
+        NeuralPMP("Pendulum-cont", solver="leapfrog")
+
+
+def test_predict_shapes_single_and_vectorised(model):
+    n, m = 2, 1
+    action, state = model.predict(np.zeros(n, dtype=np.float32))
+    assert action.shape == (m,) and state.shape == (1, 1 + 2 * n)
+    obs = np.zeros((3, n), dtype=np.float32)
+    actions, state = model.predict(obs)
+    assert actions.shape == (3, m) and actions.dtype == np.float32
+    assert state.shape == (3, 1 + 2 * n) and np.all(state[:, 0] == 1)
+    actions2, state2 = model.predict(obs, state=state, episode_start=np.zeros(3, bool))
+    assert np.all(state2[:, 0] == 2)
+    # episode_start resets a row to k = 0
+    _, state3 = model.predict(obs, state=state2, episode_start=np.array([True, False, False]))
+    assert state3[:, 0].tolist() == [1, 3, 3]
+    with pytest.raises(ValueError, match="observation must have shape"):
+        model.predict(np.zeros((3, 5)))
+    with pytest.raises(ValueError, match="state must have shape"):
+        model.predict(obs, state=np.zeros((3, 2)))
+    end = state.copy()
+    end[:, 0] = 20
+    with pytest.raises(ValueError, match="the episode of N=20 steps has ended"):
+        model.predict(obs, state=end, episode_start=np.zeros(3, bool))
+
+
+def test_predict_reads_time_from_observe_time_observations(model):
+    env = gym.make("Pendulum-cont", observe_time=True)
+    m2 = NeuralPMP(env, **TINY)
+    m2.policy.load_state_dict(model.policy.state_dict())
+    m2._completed = list(model._completed)
+    m2.policy.use_decoder_hamiltonian = model.policy.use_decoder_hamiltonian
+    obs = np.array([[0.01, 0.0, 0.25]], dtype=np.float32)  # t/T = 0.25 -> k = 5
+    _, state = m2.predict(obs, state=np.zeros((1, 5)), episode_start=np.zeros(1, bool))
+    assert state[0, 0] == 6
+
+
+def test_warns_once_when_state_is_never_passed_back(model):
+    model._predict_warned = False
+    model._predict_calls_without_state = 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(3):
+            model.predict(np.zeros((2, 2), dtype=np.float32))
+    assert sum("state=None" in str(w.message) for w in caught) == 1
+
+
+def test_save_load_predict_identical_and_continue(model, tmp_path):
+    path = tmp_path / "npmp.zip"
+    model.save(path)
+    obs = model.problem.sample_initial_states(4, "test", np.random.default_rng(1)).numpy()
+    a1, s1 = model.predict(obs.astype(np.float32))
+    loaded = NeuralPMP.load(path)  # no env: predict still works
+    a2, s2 = loaded.predict(obs.astype(np.float32))
+    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_array_equal(s1, s2)
+    assert loaded.completed_phases == model.completed_phases
+    assert loaded.control_mode == model.control_mode and loaded.preset == model.preset
+    for name in ("optimizer_hamiltonian", "optimizer_adjoint", "optimizer_backward"):
+        assert getattr(loaded.policy, name).state_dict()["state"], name
+    with pytest.raises(RuntimeError, match="no env"):
+        loaded.learn(10)
+    cont = NeuralPMP.load(path, env=gym.make("Pendulum-cont"))
+    steps = cont.num_timesteps
+    cont.learn(200, reset_num_timesteps=False, phase="forward")
+    assert cont.num_timesteps > steps
+    assert cont._iterations["forward"] > model._iterations["forward"]
+
+
+def test_load_refuses_other_grid_corrupted_and_foreign_zips(model, tmp_path):
+    path = tmp_path / "npmp.zip"
+    model.save(path)
+    with pytest.raises(ValueError, match="trained with dt=0.05 but the env has dt=0.1"):
+        NeuralPMP.load(path, env=gym.make("Pendulum-cont", dt=0.1))
+    with pytest.raises(ValueError, match="trained on .*PendulumProblem"):
+        NeuralPMP.load(path, env=gym.make("CartPole-cont"))
+    bad = tmp_path / "bad.zip"
+    bad.write_bytes(b"this is not a zip")
+    with pytest.raises(ValueError, match="not a valid zip file"):
+        NeuralPMP.load(bad)
+    other = tmp_path / "other.zip"
+    with zipfile.ZipFile(other, "w") as archive:
+        archive.writestr("hello.txt", "hi")
+    with pytest.raises(ValueError, match="not an SB3 model"):
+        NeuralPMP.load(other)
+    ppo = tmp_path / "ppo.zip"
+    PPO("MlpPolicy", gym.make("Pendulum-cont"), n_steps=64, batch_size=32).save(ppo)
+    with pytest.raises(ValueError, match="not saved by NeuralPMP"):
+        NeuralPMP.load(ppo)
+    with pytest.raises(FileNotFoundError):
+        NeuralPMP.load(tmp_path / "missing.zip")
+
+
+def test_sb3_callbacks_and_evaluate_policy(tmp_path):
+    class Count(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.calls = self.starts = self.ends = 0
+
+        def _on_training_start(self):
+            self.starts += 1
+
+        def _on_step(self):
+            self.calls += 1
+            return True
+
+        def _on_training_end(self):
+            self.ends += 1
+
+    eval_env = gym.make("Pendulum-cont")
+    stop = StopTrainingOnRewardThreshold(reward_threshold=-1e9)  # stops at the first eval
+    count = Count()
+    m = NeuralPMP("Pendulum-cont", **TINY)
+    m.learn(
+        callback=[
+            count,
+            CheckpointCallback(save_freq=2, save_path=str(tmp_path), name_prefix="npmp"),
+            EvalCallback(eval_env, callback_on_new_best=stop, eval_freq=3, n_eval_episodes=2),
+        ],
+        progress_bar=True,
+    )
+    assert count.starts == 1 and count.ends == 1 and count.calls == 3
+    assert sorted(tmp_path.glob("npmp_*_steps.zip"))
+    mean, std = evaluate_policy(m, DummyVecEnv([lambda: gym.make("Pendulum-cont")] * 2), 4)
+    assert np.isfinite(mean) and mean < 0  # rewards are −J
+
+
+def test_tensorboard_scalars(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    m = NeuralPMP("Pendulum-cont", tensorboard_log=str(tmp_path), **TINY)
+    m.learn(tb_log_name="run")
+    events = list(tmp_path.rglob("events.out.tfevents.*"))
+    assert events
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    for tag in (
+        "train/loss_adjoint_prior",
+        "train/loss_terminal",
+        "train/loss_hamiltonian",
+        "train/loss_recon_start",
+        "train/loss_recon_end",
+        "train/kl",
+        "train/hamiltonian_residual",
+        "eval/true_dynamics_eval_cost",
+        "eval/learned_flow_eval_cost",
+        "time/fps",
+    ):
+        assert tag in tags, tag
+
+
+def test_verbose_prints_sb3_tables(capsys):
+    m = NeuralPMP("Pendulum-cont", verbose=1, **dict(TINY, forward_iterations=2))
+    m.learn(phase="forward", log_interval=1)
+    out = capsys.readouterr().out
+    assert "train/" in out and "time/" in out and "|" in out
+
+
+def test_set_random_seed_and_get_env(model):
+    assert model.get_env() is not None
+    model.set_random_seed(3)
+    a = torch.rand(1)
+    model.set_random_seed(3)
+    assert torch.equal(a, torch.rand(1))
