@@ -26,8 +26,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium.utils.env_checker import check_env
-from pmp_agents.envs import ControlEnv, ControlProblem, rollout
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+from pmp_agents.envs import ControlEnv, ControlProblem, rollout
 
 
 class DampedOscillator(ControlProblem):

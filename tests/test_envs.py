@@ -7,12 +7,13 @@ import warnings
 
 import gymnasium as gym
 import numpy as np
-import pmp_agents.envs as penvs
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env as gym_check_env
-from pmp_agents.envs import ENV_IDS, ControlEnv, PendulumProblem, measure_substeps
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import pmp_agents.envs as penvs
+from pmp_agents.envs import ENV_IDS, ControlEnv, PendulumProblem, measure_substeps
 
 IDS = list(ENV_IDS)
 

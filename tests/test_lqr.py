@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import scipy.optimize
 import torch
+
 from pmp_agents.envs import ControlEnv, LQRUnevenProblem, rollout, solve_riccati
 
 GRID = np.array([0.0, 1.0, 2.0, 4.0, 8.0])

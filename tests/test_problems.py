@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+
 from pmp_agents.envs import (
     ENV_IDS,
     CartPoleProblem,

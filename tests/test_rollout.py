@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from pmp_agents.envs import ENV_IDS, ControlEnv, PendulumProblem, rollout
 
 DT = torch.float64
