@@ -102,11 +102,11 @@ ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
 #: the L-BFGS settings shared by all problems
 LBFGS_HISTORY = 10
 ARMIJO_C1 = 1e-4
-MAX_BACKTRACKS = 30
+MAX_BACKTRACKS = 6
 #: largest change of any z (radians) in one L-BFGS step
 MAX_STEP_Z = 1.0
 #: a state stops after this many consecutive iterations without progress
-STALL_ITERS = 5
+STALL_ITERS = 6
 #: ``report['converged']`` flags states whose KKT residual is below this (or gtol if larger)
 CONVERGED_KKT = 1e-5
 
@@ -345,6 +345,7 @@ def _batched_lbfgs(
     slot = 0
     done = torch.zeros(b, dtype=torch.bool)
     stalls = torch.zeros(b, dtype=torch.long)  # consecutive iterations without progress
+    first_step = torch.ones(b, dtype=z.dtype)  # per-row first trial step of the line search
     iters = 0
     for it in range(max_iters):
         iters = it + 1
@@ -385,8 +386,9 @@ def _batched_lbfgs(
         dmax = direction.abs().amax(1, keepdim=True)
         direction = direction * torch.clamp(MAX_STEP_Z / dmax.clamp_min(1e-300), max=1.0)
         slope = (g * direction).sum(1)
-        step = torch.ones(b, dtype=z.dtype)
-        z_new = z + direction
+        first_step_used = first_step
+        step = first_step.clone()
+        z_new = z + step[:, None] * direction
         f_new, g_new, gu_new = obj.value_and_grad(z_new)
         ok = torch.isfinite(f_new) & (f_new <= f + ARMIJO_C1 * step * slope)
         pending = ~ok & ~done
@@ -406,7 +408,10 @@ def _batched_lbfgs(
             pending[idx] = ~accept
         failed = ~ok  # no acceptable step: keep the old point
         z_new = torch.where(failed[:, None], z, z_new)
-        if bool(((step < 1.0) & ok).any()):  # gradients at the backtracked points
+        # next first trial: double the accepted step (at most 1, the quasi-Newton step)
+        # (a row that found no step within MAX_BACKTRACKS halvings goes on halving next time)
+        first_step = torch.where(ok, torch.clamp(2.0 * step, max=1.0), 0.5 * step)
+        if bool(((step < first_step_used) & ok).any()):  # gradients at backtracked points
             f_new, g_new, gu_new = obj.value_and_grad(z_new)
         f_new = torch.where(failed, f, f_new)
         g_new = torch.where(failed[:, None], g, g_new)
