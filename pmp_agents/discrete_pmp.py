@@ -494,7 +494,7 @@ class DiscretePMP(BaseAlgorithm):
         self._grid = _time_grid(self.problem)
         self.plan_grid = self._grid.tolist()
         self._setup_lr_schedule()
-        self.set_random_seed(self.seed)
+        super().set_random_seed(self.seed)  # not self.set_random_seed: keep a loaded _rng
         if self._rng is None:
             self._rng = np.random.default_rng(self.seed)
         self.policy = self.policy_class(
@@ -511,6 +511,13 @@ class DiscretePMP(BaseAlgorithm):
         ).to(th.float64)
         self._warned_stateless = False
         self._stateless_calls = 0
+
+    def set_random_seed(self, seed: int | None = None) -> None:
+        """Seed Python, NumPy, torch, the action space, the env (as SB3 does) and the stream
+        of training states drawn by :meth:`train`; ``None`` changes nothing."""
+        super().set_random_seed(seed)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
 
     def _excluded_save_params(self) -> list[str]:
         return [
@@ -757,9 +764,7 @@ class DiscretePMP(BaseAlgorithm):
         if isinstance(state, tuple):
             state = state[0] if len(state) == 1 else None
         starts = (
-            np.ones(b, dtype=bool)
-            if episode_start is None and state is None
-            else np.zeros(b, dtype=bool)
+            np.zeros(b, dtype=bool)
             if episode_start is None
             else np.asarray(episode_start, dtype=bool).reshape(-1)
         )

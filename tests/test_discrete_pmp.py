@@ -186,6 +186,14 @@ def test_same_seed_is_deterministic_and_other_seed_differs():
     torch.testing.assert_close(a.plan(q0), b.plan(q0), rtol=0, atol=0)
     assert a.training_history[-1]["loss"] == b.training_history[-1]["loss"]
     assert not torch.equal(a.plan(q0), c.plan(q0))
+    # set_random_seed after construction reseeds the training states too (SB3 convention)
+    d, e = _tiny(0), _tiny(0)
+    d.set_random_seed(5)
+    e.set_random_seed(5)
+    d.learn()
+    e.learn()
+    torch.testing.assert_close(d.plan(q0), e.plan(q0), rtol=0, atol=0)
+    assert not torch.equal(d.plan(q0), a.plan(q0))
 
 
 def test_save_load_round_trip(tmp_path):
