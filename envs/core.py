@@ -42,10 +42,11 @@ class ControlProblem:
     :param horizon: final time ``T`` (time units of the problem). Default ``default_horizon``.
     :param dt: control interval: a control is held constant over ``[k·dt, (k+1)·dt)``.
         ``T/dt`` must be an integer. Default ``default_dt``.
-    :param substeps: RK4 substeps per control interval. Default: ``default_substeps``
-        scaled with ``dt / default_dt`` (the defaults were measured to agree with a
-        100-substep reference to 1e-6 relative on the test split, see
-        :func:`pmp_agents.envs.measure_substeps`).
+    :param substeps: RK4 substeps per control interval. Default: ``default_substeps`` at
+        ``dt = default_dt`` (measured to agree with a 100-substep reference to 1e-6 relative
+        on the test split); for another ``dt`` the same measurement,
+        :func:`pmp_agents.envs.measure_substeps`, is run on this problem's own
+        :meth:`config` (cached per class and config).
     """
 
     #: state dimension ``n``

@@ -71,7 +71,6 @@ def test_episode_semantics_info_and_observe_time(env_id):
     q0 = env.unwrapped.state
     assert info["eval_cost"] == pytest.approx(pb.eval_cost(torch.as_tensor(q0)[None]).item())
     grid = pb.time_grid
-    rng = np.random.default_rng(0)
     total = 0.0
     for k in range(pb.num_steps):
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
@@ -86,7 +85,7 @@ def test_episode_semantics_info_and_observe_time(env_id):
         assert info["terminal_cost"] == pytest.approx(g, rel=1e-12, abs=0)
         assert reward == pytest.approx(-(info["running_cost"] + info["terminal_cost"]))
         total += reward
-    assert rng is not None and np.isfinite(total)
+    assert np.isfinite(total)
     with pytest.raises(RuntimeError, match="after the episode ended"):
         env.unwrapped.step(np.zeros(pb.control_dim, np.float32))
 
