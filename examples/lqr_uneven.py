@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from pmp_agents import DiscretePMP
-from pmp_agents.envs import LQRUnevenProblem
+from pmp_agents.envs import LQRUnevenProblem, rollout
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
@@ -78,9 +78,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         return {"gap": gap, "train_s": train_s}
 
     grid = problem.time_grid
-    q_learned = q_show.numpy()[:, 0:1] + np.concatenate(
-        [np.zeros((len(q_show), 1)), np.cumsum(np.diff(grid)[None] * plan, 1)], 1
-    )
+    q_learned = rollout(problem, q_show, controls=model.plan(q_show)).states[..., 0].numpy()
     fig, ax = plt.subplots(figsize=(6, 4))
     for i in range(len(q_show)):
         (line,) = ax.plot(grid, q_opt[i], "-", alpha=0.6)

@@ -382,7 +382,7 @@ def _table(res: dict[str, Any]) -> str:
     return header + "\n".join(lines) + "\n"
 
 
-def _plot(res: dict[str, Any], grid: list[float], path: Path) -> None:
+def _plot(res: dict[str, Any], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -482,7 +482,7 @@ def render_markdown(results: dict[str, Any], figures: dict[str, str]) -> str:
     ]
     for key, res in results["r"].items():
         rows = {row["name"]: row for row in _aggregate(res["rows"])}
-        const = next(v for n, v in rows.items() if n.startswith("best constant"))
+        const = _aggregate_named(res, "best constant")
         parts.append(f"## r = {key}\n")
         parts.append(
             f"Riccati gains `K = {np.round(res['riccati_K'], 4).tolist()}`, "
@@ -519,7 +519,7 @@ def _conclusion(results: dict[str, Any]) -> str:
     lines = ["## Conclusion\n"]
     for key, res in results["r"].items():
         rows = {row["name"]: row for row in _aggregate(res["rows"])}
-        const = next(v for n, v in rows.items() if n.startswith("best constant"))
+        const = _aggregate_named(res, "best constant")
         rl = {n: v["gap_percent"] for n, v in rows.items() if n.startswith(("PPO", "SAC"))}
         dpmp = rows.get("DiscretePMP, PMP loss Σ‖H_u‖ (paper)")
         text = (
@@ -601,10 +601,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         fig_dir = args.docs.parent / args.docs.stem
         fig_dir.mkdir(parents=True, exist_ok=True)
         figures = {}
-        grid = results["protocol"]["grid"]
         for key, res in results["r"].items():
             path = fig_dir / f"r{key}.png"
-            _plot(res, grid, path)
+            _plot(res, path)
             figures[key] = f"{args.docs.stem}/{path.name}"
         (fig_dir / "results.json").write_text(json.dumps(results, indent=1))
         args.docs.write_text(render_markdown(results, figures))
