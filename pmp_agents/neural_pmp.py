@@ -104,7 +104,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "hamiltonian_learning_rate": 3e-3,
         "exploration_noise": 0.3,
         "bounded_replay": True,
-        "probe_costates": True,
+        "probe_costates": False,
         "backward_hamiltonian_matching": 10.0,
         "init_decoder_from_phase1": True,
         "train_decoder_hamiltonian": False,
@@ -294,6 +294,16 @@ class NeuralPMP(BaseAlgorithm):
     :param search_states: pool states per cost search.
     :param search_samples: candidates per state and round of the cross-entropy search.
     :param search_rounds: rounds of the cross-entropy search.
+    :param replay_bound: bounded replay keeps states within this many ``q`` scales.
+    :param costate_bound: ... and costates within this many ``p`` scales (the costate of an
+        optimal extremal can grow well beyond its start, e.g. Pendulum p_θ from 3 to −11).
+    :param multiscale_noise: exploration and search noise with magnitudes log-uniform over
+        three decades of the ``p`` scale (for problems whose optimal costates are far
+        below the scale, e.g. CartPole).
+    :param scale_controls: constant controls (fractions of the box) of the rollouts that set
+        the ``q`` normalisation.
+    :param probe_start_region: also store tuples at states around the train states (5x
+        their spread) with multi-scale costates.
     :param distill_steps: regression steps of ``P_φ`` / ``P(q, t)`` per iteration.
     :param act_search_rounds: rounds of the acting-time search (``shooting_*`` modes).
     :param act_search_samples: candidates per round of the acting-time search.
@@ -384,6 +394,11 @@ class NeuralPMP(BaseAlgorithm):
         search_samples: int = 48,
         search_rounds: int = 5,
         distill_steps: int = 10,
+        replay_bound: float = 3.0,
+        costate_bound: float = 6.0,
+        probe_start_region: bool = False,
+        multiscale_noise: bool = False,
+        scale_controls: tuple[float, ...] = (0.0, 0.5, -0.5, 1.0, -1.0),
         act_search_rounds: int = 4,
         act_search_samples: int = 32,
         backward_budget_fraction: float = 0.025,
@@ -510,6 +525,11 @@ class NeuralPMP(BaseAlgorithm):
         self.search_samples = int(search_samples)
         self.search_rounds = int(search_rounds)
         self.distill_steps = int(distill_steps)
+        self.replay_bound = float(replay_bound)
+        self.costate_bound = float(costate_bound)
+        self.probe_start_region = bool(probe_start_region)
+        self.multiscale_noise = bool(multiscale_noise)
+        self.scale_controls = tuple(float(c) for c in scale_controls)
         self.act_search_rounds = int(act_search_rounds)
         self.act_search_samples = int(act_search_samples)
         self.act_search_seed = 0 if seed is None else int(seed)
@@ -699,7 +719,7 @@ class NeuralPMP(BaseAlgorithm):
         n_steps = pb.num_steps
         states = []
         with torch.no_grad():
-            for frac in (0.0, 0.25, -0.25):
+            for frac in self.scale_controls:
                 u = (frac * hi if frac >= 0 else -frac * lo).expand(pool.shape[0], -1)
                 ctrl = u[:, None, :].expand(-1, n_steps, -1).contiguous()
                 res = rollout(pb, pool, controls=ctrl, compute_eval=False)
@@ -794,8 +814,8 @@ class NeuralPMP(BaseAlgorithm):
         ok = torch.isfinite(q).all(1) & torch.isfinite(p).all(1)
         if self.bounded_replay:
             h = self.policy.hamiltonian
-            ok &= (((q - h.q_shift) / h.q_scale).abs() < 3.0).all(1)
-            ok &= ((p / h.p_scale).abs() < 3.0).all(1)
+            ok &= (((q - h.q_shift) / h.q_scale).abs() < self.replay_bound).all(1)
+            ok &= ((p / h.p_scale).abs() < self.costate_bound).all(1)
         q, p = q[ok], p[ok]
         if q.shape[0] == 0:
             return 0
@@ -836,6 +856,7 @@ class NeuralPMP(BaseAlgorithm):
         b = self._split(self._memory[idx])
         s = self._target_scales()
         h_pred = net(b["q"], b["p"])
+        residual = (h_pred - b["h"]).abs().mean().detach()
         if self.normalize:
             # per-sample weights: residuals of h and ∂h/∂q scale with |p|; weigh every
             # decade of costates alike
@@ -844,7 +865,6 @@ class NeuralPMP(BaseAlgorithm):
         else:
             w = torch.ones_like(h_pred)[:, None]
         value = self._loss(w[:, 0] * h_pred / s["h"], w[:, 0] * b["h"] / s["h"])
-        residual = (h_pred - b["h"]).abs().mean().detach()
         if gradient_weight > 0:
             h_q, h_p = net.gradients(b["q"], b["p"])
             grad = self._loss(h_p / s["f"], b["f"] / s["f"]) + self._loss(
@@ -854,13 +874,13 @@ class NeuralPMP(BaseAlgorithm):
             grad = torch.zeros((), dtype=h_pred.dtype)
         if hasattr(net, "parts") and gradient_weight > 0:
             # the structured net also matches the tuple itself: a(q) + B(q)û = f(q, û) and
-            # l₀(q) + Rû² = l(q, û) (linear in B, which removes the B = 0 saddle of the
-            # gradient loss, where the net's own minimiser and hence ∂(Bu)/∂B vanish)
+            # l₀(q) + Rû² = l(q, û) (linear in B: removes the B = 0 saddle of the gradient
+            # loss, where the net's own minimiser and hence ∂(Bu)/∂B vanish)
             a, b_mat, l0 = net.parts(b["q"])
             f_hat = a + torch.einsum("bnm,bm->bn", b_mat, b["u"])
             l_hat = l0 + (net.control_weights * b["u"] * b["u"]).sum(-1)
-            s_l = self._memory[:, 3 * self._problem.state_dim + self._problem.control_dim]
-            s_l = s_l.std().clamp_min(1e-8)
+            col = 3 * self._problem.state_dim + self._problem.control_dim
+            s_l = self._memory[:, col].std().clamp_min(1e-8)
             grad = grad + self._loss(f_hat / s["f"], b["f"] / s["f"])
             grad = grad + self._loss(l_hat / s_l, b["l"] / s_l)
         return value, grad, residual
@@ -933,16 +953,17 @@ class NeuralPMP(BaseAlgorithm):
             sig = std * scale.expand(b, n)
             for r in range(rounds):
                 noise = torch.randn(b, samples, n, dtype=states.dtype, generator=generator)
-                if r == 0:  # multi-scale cloud: magnitudes log-uniform over 3 decades
+                if r == 0 and self.multiscale_noise:  # magnitudes log-uniform over 3 decades
                     noise = noise * _log_uniform((b, samples, 1), states.dtype, generator=generator)
                 cand = best_p[:, None] + sig[:, None] * noise
                 if r == 0 and uniform:
                     uni = torch.rand(b, samples // 2, n, dtype=states.dtype, generator=generator)
                     uni = uni * 2 - 1
                     uni = uni * 3.0 * scale
-                    uni = uni * _log_uniform(
-                        (b, samples // 2, 1), states.dtype, generator=generator
-                    )
+                    if self.multiscale_noise:
+                        uni = uni * _log_uniform(
+                            (b, samples // 2, 1), states.dtype, generator=generator
+                        )
                     cand = torch.cat([cand[:, : samples - samples // 2], uni], 1)
                 cand = torch.maximum(torch.minimum(cand, 3.0 * scale), -3.0 * scale)
                 qq = states[:, None].expand(-1, samples, -1).reshape(-1, n)
@@ -1041,7 +1062,7 @@ class NeuralPMP(BaseAlgorithm):
                         for x, s in zip(parts_q, parts_s)
                     ]
                 )
-                mag = _log_uniform((q0e.shape[0], 1), q0e.dtype) if self.normalize else 1.0
+                mag = _log_uniform((q0e.shape[0], 1), q0e.dtype) if self.multiscale_noise else 1.0
                 p0 = p_base + noise * mag * h.p_scale * torch.randn_like(q0e)
                 fl = hamiltonian_flow(h, q0e, p0, grid, create_graph=False, **kw)
             queries += self._push(fl.q[b0:], fl.p[b0:])
@@ -1052,6 +1073,16 @@ class NeuralPMP(BaseAlgorithm):
                 n_t = table[0].shape[0]
                 nodes_q = fl.q[2 * b0 : 2 * b0 + n_t]
                 nodes_p = fl.p[2 * b0 : 2 * b0 + n_t]
+
+        if self.probe_start_region:
+            # coverage of the start region: states around the train states (5x their
+            # spread) with costates over three decades
+            spread = self._pool.std(0)
+            pick = self._pool[torch.randint(0, self._pool.shape[0], (self.batch_size,))]
+            q_probe = pick + 5.0 * spread * torch.randn_like(pick)
+            mag = _log_uniform((q_probe.shape[0], 1), q_probe.dtype)
+            p_probe = 3.0 * h.p_scale * mag * (torch.rand_like(q_probe) * 2 - 1)
+            queries += self._push(q_probe, p_probe)
 
         # P_φ step (through the flow of the frozen h_θ unless joint)
         if not in_warmup:
