@@ -285,8 +285,12 @@ class ControlSequencePolicy(BasePolicy):
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
+        """Kwargs that rebuild this policy in SB3's ``policy.save``/``Policy.load`` (the
+        learning rate is not needed there, as in SB3's own policies)."""
         data = super()._get_constructor_parameters()
+        data.pop("normalize_images", None)  # Box states, no images
         data.update(
+            lr_schedule=self._dummy_schedule,
             state_dim=self.state_dim,
             num_steps=self.num_steps,
             net_arch=self.net_arch,

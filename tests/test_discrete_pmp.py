@@ -216,6 +216,11 @@ def test_save_load_round_trip(tmp_path):
         model.predict(obs, episode_start=start)[0], loaded.predict(obs, episode_start=start)[0]
     )
     assert loaded.num_timesteps == model.num_timesteps
+    # SB3's policy-only save/load (BasePolicy.save, Policy.load) round-trips the network
+    model.policy.save(tmp_path / "policy.pt")
+    policy = type(model.policy).load(tmp_path / "policy.pt")
+    q0 = torch.as_tensor(obs, dtype=torch.float64)
+    torch.testing.assert_close(policy(q0), model.policy(q0), rtol=0, atol=0)
     # with an env of another grid: refused
     with pytest.raises(ValueError, match="time grid"):
         DiscretePMP.load(path, env=ControlEnv(LQRUnevenProblem(r=0.1, grid=[0, 1, 2, 3, 8])))
