@@ -48,9 +48,14 @@ def rollout_model(
             obs, state=carry["state"], episode_start=start, deterministic=deterministic
         )
         actions = np.asarray(actions, dtype=np.float64).reshape(b, problem.control_dim)
-        if not np.all(np.isfinite(actions)):
+        bad = ~np.isfinite(actions).all(1)
+        if bad.any():
             raise FloatingPointError(
-                f"{type(model).__name__}.predict returned non-finite actions at step k={k}."
+                f"{type(model).__name__}.predict returned non-finite actions at step k={k} "
+                f"(t={t:g}) for {int(bad.sum())} of {b} states, e.g. observation "
+                f"{obs[bad][0].tolist()} -> {actions[bad][0].tolist()}; expected finite controls "
+                "in the action box. The model's outputs diverged: check its training losses or "
+                "load an earlier checkpoint."
             )
         return torch.as_tensor(actions, dtype=q.dtype, device=q.device)
 

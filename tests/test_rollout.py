@@ -111,3 +111,23 @@ def test_rollout_input_errors():
         rollout(pb, torch.zeros(3, 3, dtype=DT), controls=u)
     with pytest.raises(ValueError, match=r"controls must have shape \[B=3, N=20, m=1\]"):
         rollout(pb, q0, controls=torch.zeros(3, 19, 1, dtype=DT))
+
+
+def test_rollout_model_carries_state_and_rejects_non_finite_actions():
+    from pmp_agents.evaluation import rollout_model
+
+    class Counter:
+        """predict: u = -q at step 0, NaN for the second state at step 2 (state = k)."""
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            k = np.zeros(len(obs)) if state is None else state + 1
+            assert np.array_equal(episode_start, k == 0)
+            u = -obs[:, :1].astype(np.float64)
+            if k[0] == 2:
+                u[1] = np.nan
+            return u, k
+
+    pb = PendulumProblem()
+    q0 = pb.sample_initial_states(3, "test", np.random.default_rng(0))
+    with pytest.raises(FloatingPointError, match=r"non-finite actions at step k=2 .* 1 of 3"):
+        rollout_model(Counter(), pb, q0)
