@@ -44,7 +44,7 @@ from stable_baselines3.common.callbacks import (
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from torch import nn
 
 from pmp_agents.envs import ControlEnv, ControlProblem, resolve_problem
@@ -859,12 +859,16 @@ def _problem_of_env(env: Any) -> tuple[ControlProblem, bool]:
                 f"{type(inner).__name__}, which changes the observations. Remove that wrapper."
             )
         inner = inner.venv
+    if isinstance(inner, DummyVecEnv):
+        for sub in inner.envs:
+            _reject_observation_wrappers(sub)
     if isinstance(inner, VecEnv):
         try:
             unwrapped = inner.get_attr("unwrapped")[0]
         except Exception as err:  # pragma: no cover - exotic VecEnvs
             raise TypeError(f"could not read the problem of {type(inner).__name__}") from err
     elif isinstance(inner, gym.Env):
+        _reject_observation_wrappers(inner)
         unwrapped = inner.unwrapped
     else:
         raise TypeError(f"expected a gymnasium.Env or VecEnv; received {type(env).__name__}.")
@@ -883,6 +887,18 @@ def _problem_of_env(env: Any) -> tuple[ControlProblem, bool]:
             f"observation space shape {obs_shape} is neither (n,)=({n},) nor (n+1,) with time."
         )
     return problem, obs_shape == (n + 1,)
+
+
+def _reject_observation_wrappers(env: Any) -> None:
+    """Refuse Gymnasium wrappers that change the observed state (normalising, stacking)."""
+    e = env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, gym.ObservationWrapper) or "FrameStack" in type(e).__name__:
+            raise ValueError(
+                f"DiscretePMP plans from the raw state q; received an env wrapped in "
+                f"{type(e).__name__}, which changes the observations. Remove that wrapper."
+            )
+        e = e.env
 
 
 def _check_same_grid(saved_grid: Sequence[float], new: ControlProblem) -> None:

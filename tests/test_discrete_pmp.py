@@ -274,6 +274,11 @@ def test_bad_constructor_inputs():
     venv = VecNormalize(DummyVecEnv([lambda: ControlEnv(LQRUnevenProblem())]))
     with pytest.raises(ValueError, match="VecNormalize"):
         DiscretePMP(venv)
+    normalised = gym.wrappers.NormalizeObservation(ControlEnv(LQRUnevenProblem()))
+    with pytest.raises(ValueError, match="NormalizeObservation"):
+        DiscretePMP(normalised)
+    with pytest.raises(ValueError, match="NormalizeObservation"):
+        DiscretePMP(DummyVecEnv([lambda: normalised]))
     with pytest.raises(ValueError, match="needs an env"):
         DiscretePMP()
 
