@@ -477,6 +477,16 @@ class DiscretePMP(BaseAlgorithm):
 
     # ------------------------------------------------------------------ setup / saving
     def _setup_model(self) -> None:
+        if not (
+            isinstance(self.policy_class, type)
+            and issubclass(self.policy_class, ControlSequencePolicy)
+        ):
+            raise TypeError(
+                f"DiscretePMP needs a ControlSequencePolicy (or a subclass); received policy class "
+                f"{getattr(self.policy_class, '__name__', self.policy_class)!r}. If this came "
+                "from DiscretePMP.load, the zip was saved by another algorithm: load it with "
+                "that algorithm's class."
+            )
         if self.env is not None:
             problem, observe_time = _problem_of_env(self.env)
             if self.problem_spec is not None and self.problem_spec[0] != problem.spec_id:

@@ -221,6 +221,12 @@ def test_save_load_round_trip(tmp_path):
     policy = type(model.policy).load(tmp_path / "policy.pt")
     q0 = torch.as_tensor(obs, dtype=torch.float64)
     torch.testing.assert_close(policy(q0), model.policy(q0), rtol=0, atol=0)
+    # a zip of another algorithm: a clear error, not a missing-env one
+    from stable_baselines3 import PPO
+
+    PPO("MlpPolicy", pmp_agents.make("LQR-uneven"), n_steps=8, batch_size=8).save(tmp_path / "p")
+    with pytest.raises(TypeError, match="saved by another algorithm"):
+        DiscretePMP.load(tmp_path / "p.zip")
     # with an env of another grid: refused
     with pytest.raises(ValueError, match="time grid"):
         DiscretePMP.load(path, env=ControlEnv(LQRUnevenProblem(r=0.1, grid=[0, 1, 2, 3, 8])))
