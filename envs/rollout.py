@@ -51,7 +51,8 @@ def rollout(
     :param q0: initial states ``[B, n]`` (their dtype is used throughout; float64 matches
         the env to round-off).
     :param controls: piecewise-constant controls ``[B, N, m]`` (or ``[N, m]``, broadcast).
-    :param policy: instead of ``controls``, a callable ``policy(q [B, n], k, t) -> u [B, m]``.
+    :param policy: instead of ``controls``, a callable ``policy(q [B, n], k, t) -> u [B, m]``
+        (a tensor keeps its graph; array-likes are converted).
     :param compute_eval: also compute ``eval_costs`` (skip it in inner optimisation loops).
     """
     if (controls is None) == (policy is None):
@@ -78,7 +79,13 @@ def rollout(
         if controls is not None:
             u = controls[:, k]
         else:
-            u = policy(q, k, float(grid[k])).to(q0.dtype).reshape(b, m)
+            u = torch.as_tensor(policy(q, k, float(grid[k])), dtype=q0.dtype, device=q0.device)
+            if u.numel() != b * m:
+                raise ValueError(
+                    f"policy(q, k={k}, t) must return controls [B={b}, m={m}]; received shape "
+                    f"{tuple(u.shape)}. To fix, return one control row per state of q."
+                )
+            u = u.reshape(b, m)
         q, c = problem.integrate_interval(q, u, float(grid[k + 1] - grid[k]))
         states.append(q)
         applied.append(u)

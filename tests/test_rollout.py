@@ -111,6 +111,10 @@ def test_rollout_input_errors():
         rollout(pb, torch.zeros(3, 3, dtype=DT), controls=u)
     with pytest.raises(ValueError, match=r"controls must have shape \[B=3, N=20, m=1\]"):
         rollout(pb, q0, controls=torch.zeros(3, 19, 1, dtype=DT))
+    with pytest.raises(ValueError, match=r"must return controls \[B=3, m=1\]; received shape \(2,"):
+        rollout(pb, q0, policy=lambda q, k, t: torch.zeros(2, 1))
+    numpy_policy = rollout(pb, q0, policy=lambda q, k, t: np.full((3, 1), 0.5))
+    torch.testing.assert_close(numpy_policy.controls, torch.full((3, 20, 1), 0.5, dtype=DT))
 
 
 def test_rollout_model_carries_state_and_rejects_non_finite_actions():
