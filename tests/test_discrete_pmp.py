@@ -336,7 +336,8 @@ def test_lqr_study_smoke(tmp_path):
 
     docs = tmp_path / "docs" / "study.md"
     argv = ["--out", str(tmp_path / "out"), "--docs", str(docs), "--r", "0.1", "--n-test", "50"]
-    argv += ["--ppo-steps", "512", "--sac-steps", "600", "--dpmp-iterations", "3"]
+    # SAC starts learning after 500 steps: 520 steps = 20 updates, enough for a smoke run
+    argv += ["--ppo-steps", "512", "--sac-steps", "520", "--dpmp-iterations", "3"]
     results = lqr_study.main(argv)
     names = [row["name"] for row in results["r"]["0.1"]["rows"]]
     assert any(n.startswith("PPO observing (q, t/T)") for n in names)
