@@ -14,7 +14,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from .core import ControlProblem
+from .core import SPLITS, ControlProblem
 
 __all__ = ["ScalarFormProblem", "PendulumProblem", "CartPoleProblem", "MountainCarProblem"]
 
@@ -129,8 +129,11 @@ def _uniform(rng: np.random.Generator | None, n: int, low, high) -> np.ndarray:
 
 
 def _check_split(split: str) -> None:
-    if split not in ("train", "test"):
-        raise ValueError(f"split must be 'train' or 'test'; received {split!r}.")
+    if split not in SPLITS:
+        raise ValueError(
+            f"split must be 'train' or 'test'; received {split!r}. To fix, pass "
+            "split='train' (training states) or split='test' (evaluation states)."
+        )
 
 
 class PendulumProblem(ScalarFormProblem):
