@@ -23,8 +23,10 @@
 #     ≈ zero control (J 1.70): a short run suffices.
 #   LQR-uneven: 4 steps per episode; short run (not tuned: a feedback policy u(q, t) can be
 #     optimal there, see pmp_agents.benchmark.lqr_study).
-#   MountainCar-cont@T200 (horizon 200, dt 1): untuned placeholder; the car must learn to
-#     pump within 200 steps, which these budgets do not reach (oracle J* ≈ 56).
+#   MountainCar-cont@T200 (horizon 200, dt 1, substeps 2): not tuned. With t/T, 200k steps
+#     (81 s): J = 4507 on 200 test states, worse than zero control (3862; oracle 58.5,
+#     SPEC 56.45); the curve (500 states) swung 1081 (25k) -> 13129 (100k) -> 6632 (200k).
+#     The car has to discover pumping over 200-step episodes; this budget does not do it.
 Pendulum-cont:
   n_timesteps: 200000
   policy: MlpPolicy

@@ -20,7 +20,9 @@
 #     before: SAC 0.13-0.27; PPO reaches 7.9e-4).
 #   MountainCar-cont (T=1): 3k steps -> 1.7015 (≈ zero control 1.70; nothing is reachable).
 #   LQR-uneven: short run, not tuned.
-#   MountainCar-cont@T200: untuned placeholder (200-step episodes; the car must pump).
+#   MountainCar-cont@T200 (horizon 200, dt 1, substeps 2), with t/T, 20k steps (152 s):
+#     J = 713 on 200 test states (zero control 3862, oracle 58.5, SPEC 56.45); curve 24717
+#     (2.5k) -> 1554 (5k) -> 1005 (10k) -> 754 (15k) -> 706 (20k): still improving; not tuned.
 Pendulum-cont:
   n_timesteps: 20000
   policy: MlpPolicy
@@ -57,7 +59,7 @@ LQR-uneven:
   policy_kwargs: "dict(net_arch=[64, 64])"
 MountainCar-cont@T200:
   env_kwargs: {horizon: 200, dt: 1, substeps: 2}
-  n_timesteps: 30000
+  n_timesteps: 20000
   policy: MlpPolicy
   learning_rate: 1.0e-3
   buffer_size: 100000
