@@ -83,8 +83,9 @@ class OracleResult:
 #:   LQR-capture feedback all stalled far away (mean J 175-722 after 225 iterations). What
 #:   works: grid dynamic programming ("dp", :func:`grid_dp_controls`, 161x61 cells over
 #:   ``dp_bounds``, 11 control levels, ~16 s) gives J 61.75 (SPEC §6 optimum 56.45), and
-#:   L-BFGS polishes it to 59.09 / 58.67 / 58.52 after 50 / 75 / 100 iterations (~2-4 s per
-#:   iteration on a loaded machine: one fwd+bwd of 200 steps x 2 substeps costs 0.9 s).
+#:   L-BFGS polishes it to 59.09 / 58.67 / 58.5-58.7 after 50 / 75 / 100 iterations
+#:   (+3.7-4.0%; 150-170 s on a loaded machine: one fwd+bwd of 200 steps x 2 substeps costs
+#:   0.9 s for 200 states).
 #: - LQR-uneven: convex quadratic; one restart.
 ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     "PendulumProblem": {"inits": ["zero"], "max_iters": 200},
