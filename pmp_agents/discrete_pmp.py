@@ -44,7 +44,13 @@ from stable_baselines3.common.callbacks import (
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env import (
+    DummyVecEnv,
+    VecEnv,
+    VecEnvWrapper,
+    VecFrameStack,
+    VecNormalize,
+)
 from torch import nn
 
 from pmp_agents.envs import ControlEnv, ControlProblem, resolve_problem
@@ -863,7 +869,7 @@ def _problem_of_env(env: Any) -> tuple[ControlProblem, bool]:
     """The control problem and ``observe_time`` flag behind a (vectorised) env."""
     inner = env
     while isinstance(inner, VecEnvWrapper):
-        if type(inner).__name__ in ("VecNormalize", "VecFrameStack"):
+        if isinstance(inner, (VecNormalize, VecFrameStack)):
             raise ValueError(
                 f"DiscretePMP plans from the raw state q; received an env wrapped in "
                 f"{type(inner).__name__}, which changes the observations. Remove that wrapper."
