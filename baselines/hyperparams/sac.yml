@@ -14,7 +14,8 @@
 #     gamma 1.0 -> 2.23; gamma 1.0 + lr 3e-4 -> 2.96; ent_coef auto_0.1 (15k) -> 2.07;
 #     auto_0.1 + train_freq 4/gradient_steps 2 -> 9.42; fixed ent_coef 0.01 / 0.1 / 0.3
 #     (10k) -> 8.95 / 2.98 / 3.09; use_sde (10k) -> 2.49; 256x256 + lr 3e-4 (10k) -> 3.09;
-#     learning_starts 5000 (10k) -> 2.92 / 4.17 (seeds 0/1); stopping at 2.5k steps ->
+#     learning_starts 5000 (10k) -> 2.92 / 4.17 (seeds 0/1); gamma 0.9 / 0.95 (10k) ->
+#     3.16 / 3.64 (1.89 / 1.82 at 2.5k); stopping at 2.5k steps ->
 #     1.69-2.72 over seeds (without t/T 2.00). PPO is the strong baseline here (1.607).
 #   CartPole-cont with t/T: 10k steps 0.159 (60 s), 20k 0.131 (far from the oracle, as seen
 #     before: SAC 0.13-0.27; PPO reaches 7.9e-4).
