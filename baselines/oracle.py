@@ -17,10 +17,20 @@ the bound is a stationary point in ``z``, as it should be at a constrained optim
 Convergence is reported in ``u``: the projected gradient ``u − clip(u − ∇_u J)`` (the KKT
 residual of the box-constrained problem) per state.
 
-Restarts: for the non-convex problems several initial control sequences are optimised
-(zero, constant, bang-bang pumping schedules, a rolled-out energy-pumping feedback, seeded
-random ones); the best per state is kept. :data:`ORACLE_SETTINGS` gives the per-problem
+Restarts: several initial control sequences can be optimised (zero, constant, bang-bang
+schedules, rolled-out feedbacks, seeded random ones, and for 2-D problems a grid
+dynamic-programming solution, :func:`grid_dp_controls`); the best per state is kept, and
+a state keeps zero control (the box centre) if that is cheaper than every restart, so the
+oracle is never worse than zero control. :data:`ORACLE_SETTINGS` gives the per-problem
 defaults and how they were tuned.
+
+Example::
+
+    from pmp_agents.envs import get_problem
+    from pmp_agents.baselines.oracle import solve_oracle
+    problem = get_problem("Pendulum-cont")
+    q0 = problem.sample_initial_states(2000, "test", np.random.default_rng(0))
+    result = solve_oracle(problem, q0, verbose=True)   # mean J 1.6057, ~3 s on one core
 """
 
 from __future__ import annotations
@@ -36,7 +46,13 @@ import torch
 
 from pmp_agents.envs import ControlProblem, Rollout, rollout
 
-__all__ = ["ORACLE_SETTINGS", "OracleResult", "solve_oracle", "initial_controls"]
+__all__ = [
+    "ORACLE_SETTINGS",
+    "OracleResult",
+    "grid_dp_controls",
+    "initial_controls",
+    "solve_oracle",
+]
 
 
 @dataclass
@@ -467,7 +483,8 @@ def solve_oracle(
         box, e.g. a policy's controls to polish), optimised as additional restarts.
     :param gtol: a state has converged when the ∞-norm of its projected gradient in ``u``
         (KKT residual) is below this.
-    :param ftol: ... or when one iteration lowers its ``J`` by less than this (relative).
+    :param ftol: ... or when ``STALL_ITERS`` iterations in a row lower its ``J`` by less
+        than this (relative) or find no acceptable step.
     :param verbose: print progress.
     :return: :class:`OracleResult` with the best controls per state over all restarts.
     """
@@ -507,6 +524,8 @@ def solve_oracle(
                 problem.clip_control(extra[r].reshape(-1, expected[2])).reshape(expected)
             )
             names.append(f"init[{r}]")
+    if not guesses:
+        raise ValueError("no initial guess: pass restarts=[...] with at least one name, or init.")
     b, n_restarts = q0.shape[0], len(guesses)
     low, high = _box(problem)
     centre, half = 0.5 * (low + high), 0.5 * (high - low)
