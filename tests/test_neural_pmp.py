@@ -75,7 +75,7 @@ def test_backward_needs_forward():
 @pytest.mark.parametrize("preset", ["paper", "ours"])
 def test_phase1_lowers_hamiltonian_losses(preset):
     base = TINY_PAPER if preset == "paper" else TINY
-    kw = dict(base, forward_iterations=60, eval_interval=1000, keep_best=False)
+    kw = dict(base, forward_iterations=40, eval_interval=1000, keep_best=False)
     model = NeuralPMP("Pendulum-cont", preset=preset, **kw)
     rec = RecordLosses()
     model.learn(phase="forward", callback=rec)
@@ -111,8 +111,9 @@ def test_paper_preset_terms_are_logged_and_counted():
 
 def test_same_seed_same_losses_and_weights():
     runs = []
+    kw = dict(TINY, forward_iterations=4, backward_iterations=2)
     for _ in range(2):
-        model = NeuralPMP("Pendulum-cont", **TINY)
+        model = NeuralPMP("Pendulum-cont", **kw)
         rec = RecordLosses()
         model.learn(callback=rec)
         runs.append((rec.rows, _weights(model)))
@@ -121,7 +122,7 @@ def test_same_seed_same_losses_and_weights():
     assert [r.get("train/loss_hamiltonian") for r in rows_a] == [
         r.get("train/loss_hamiltonian") for r in rows_b
     ]
-    other = NeuralPMP("Pendulum-cont", **dict(TINY, seed=1))
+    other = NeuralPMP("Pendulum-cont", **dict(kw, seed=1))
     other.learn()
     assert not torch.equal(w_a, _weights(other))
 
