@@ -1290,7 +1290,16 @@ def _log_rows(
 
 
 # the heaviest families first, so that --jobs balances the load
-_COST_ORDER = ("neuralpmp_paper", "neuralpmp", "sac_time", "sac", "ppo_time", "ppo", "oracle")
+_COST_ORDER = (
+    "neuralpmp",
+    "random_hamiltonian",
+    "neuralpmp_paper",
+    "sac_time",
+    "sac",
+    "ppo_time",
+    "ppo",
+    "oracle",
+)
 
 
 def run_env(spec: EnvSpec, cfg: BenchmarkConfig, out: Path) -> EnvResult:
