@@ -15,7 +15,14 @@ from pmp_agents.flows import (
 )
 from pmp_agents.nets import ControlAffineHamiltonianNet, HamiltonianNet
 
-torch.set_default_dtype(torch.float64)
+
+@pytest.fixture(autouse=True)
+def _float64_default():
+    """These tests build tensors in float64; restore the default afterwards (it is global)."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
 
 
 def pendulum_h(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
