@@ -271,6 +271,12 @@ class NeuralPMP(BaseAlgorithm):
     ("paper settings": 640 train states, batch 32, Adam 1e-3; ``forward_iterations`` and
     ``backward_iterations``).
 
+    **Speed.** The nets are tiny, so the cost is per-op overhead: call
+    ``torch.set_num_threads(1)``. Measured on Pendulum-cont (shared 2-core machine, load ~4,
+    ``pmp_agents/benchmark/neural_pmp_speed.py``): ours phase 1 28.5 s + phase 2 6.7 s,
+    paper 14.1 s + 7.4 s with one thread; with two intra-op threads the same run took more
+    than 9 minutes (thread contention on tiny tensors).
+
     **Departures from the paper's text** (SPEC §3): its second term is written
     ``‖P_φ(q_T) − p_T‖²``; we use the PMP condition ``‖p_T − ∇g(q_T)‖²`` (as its code
     does); ``f̂ = f(q, û)``; ``p0* = ∇g(q0)`` (the reference's choice; ``alpha1=0`` is the
