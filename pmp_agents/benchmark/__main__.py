@@ -165,7 +165,8 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit status (1 if a row failed under ``--strict``)."""
+    """Entry point; returns the exit status (0; a failing row is reported in the outputs,
+    and under ``--strict`` its exception propagates instead)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     argv_list = list(sys.argv[1:] if argv is None else argv)

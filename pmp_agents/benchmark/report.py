@@ -315,7 +315,14 @@ def render_markdown(
     for env in results.envs:
         lines += [f"{h}# {env.key}", "", _env_caption(env) + ".", ""]
         if timings:
-            lines += [f"Wall time for this env: {env.wall_time_s / 60:.1f} min.", ""]
+            if results.config.jobs > 1:
+                lines += [
+                    f"Time spent on this env: {env.wall_time_s / 60:.1f} min (summed over its "
+                    f"rows, which ran in {results.config.jobs} parallel workers).",
+                    "",
+                ]
+            else:
+                lines += [f"Wall time for this env: {env.wall_time_s / 60:.1f} min.", ""]
         lines += ["**True dynamics** (all rows):", "", true_dynamics_table(env, timings), ""]
         lf = learned_flow_table(env)
         if lf:
