@@ -12,8 +12,11 @@ can look better than anything physically reachable. The oracle optimises the 20 
 constant controls of each state directly: its J is the physical limit, and the "gap" column
 is every row's distance from it.
 
-This is ``python -m pmp_agents.benchmark --env Pendulum-cont --models ...`` with a smaller
-budget; see ``docs/benchmarks.md`` for the full benchmark.
+Each learner trains with its tuned setting (NeuralPMP's defaults, the PPO/SAC YAML files of
+``pmp_agents.baselines``; ``--budget N`` gives every learner N env queries instead), in two
+worker processes. This is ``python -m pmp_agents.benchmark --env Pendulum-cont --models
+zero,neuralpmp,ppo_time,sac_time,oracle --jobs 2``; see ``docs/benchmarks.md`` for the full
+benchmark (all rows, including the Random Hamiltonian and the paper-faithful preset).
 """
 
 from __future__ import annotations
@@ -26,19 +29,23 @@ import torch
 from pmp_agents.benchmark.harness import BenchmarkConfig, run_benchmark
 from pmp_agents.benchmark.report import learned_flow_table, true_dynamics_table
 
-ROWS = ["zero", "random_hamiltonian", "neuralpmp_phase1", "neuralpmp", "sac_time", "oracle"]
+ROWS = ["zero", "neuralpmp", "ppo_time", "sac_time", "oracle"]
 
 
 def run(argv: list[str] | None = None):
     """Run the comparison; returns the :class:`BenchmarkResults`."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--budget", type=int, default=20_000, help="env queries per learner (default %(default)s)."
+        "--budget",
+        type=int,
+        default=None,
+        help="env queries per learner (default: each learner's tuned setting).",
     )
     parser.add_argument("--n-test", type=int, default=2000, help="test states.")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="results/compare_pendulum")
     parser.add_argument("--quick", action="store_true", help="tiny budgets, 200 states.")
+    parser.add_argument("--jobs", type=int, default=2, help="parallel worker processes.")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -46,11 +53,12 @@ def run(argv: list[str] | None = None):
         envs=["Pendulum-cont"],
         models=ROWS,
         seeds=[args.seed],
-        budget=None if args.quick else args.budget,
+        budget=args.budget,
         n_test=args.n_test,
         quick=args.quick,
         out=args.out,
         save_models=False,
+        jobs=args.jobs,
     )
     results = run_benchmark(
         config,
