@@ -30,7 +30,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
-import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -39,20 +38,13 @@ from stable_baselines3.common.callbacks import (
     BaseCallback,
     CallbackList,
     ConvertCallback,
-    ProgressBarCallback,
 )
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule
-from stable_baselines3.common.vec_env import (
-    DummyVecEnv,
-    VecEnv,
-    VecEnvWrapper,
-    VecFrameStack,
-    VecNormalize,
-)
 from torch import nn
 
+from pmp_agents._sb3_common import TimestepProgressBar, problem_of_env
 from pmp_agents.envs import ControlEnv, ControlProblem, resolve_problem
 from pmp_agents.envs import make as make_env
 from pmp_agents.envs import rollout as true_rollout
@@ -318,19 +310,6 @@ class ControlSequencePolicy(BasePolicy):
         return self.forward(observation[:, : self.state_dim])[:, 0]
 
 
-class _IterationProgressBar(ProgressBarCallback):
-    """SB3's progress bar, advanced by the timesteps of each iteration (not by ``n_envs``)."""
-
-    def _on_training_start(self) -> None:
-        super()._on_training_start()
-        self._seen = self.model.num_timesteps
-
-    def _on_step(self) -> bool:
-        self.pbar.update(self.model.num_timesteps - self._seen)
-        self._seen = self.model.num_timesteps
-        return True
-
-
 # ---------------------------------------------------------------------------- algorithm
 class DiscretePMP(BaseAlgorithm):
     """Discrete-time PMP of the paper's §3 with the Stable-Baselines3 API.
@@ -574,7 +553,7 @@ class DiscretePMP(BaseAlgorithm):
         if not isinstance(callback, BaseCallback):
             callback = ConvertCallback(callback)
         if progress_bar:
-            callback = CallbackList([callback, _IterationProgressBar()])
+            callback = CallbackList([callback, TimestepProgressBar()])
         callback.init_callback(self)
         return callback
 
@@ -867,35 +846,7 @@ def _build_env(env: Any, env_kwargs: dict[str, Any]) -> Any:
 
 def _problem_of_env(env: Any) -> tuple[ControlProblem, bool]:
     """The control problem and ``observe_time`` flag behind a (vectorised) env."""
-    inner = env
-    while isinstance(inner, VecEnvWrapper):
-        if isinstance(inner, (VecNormalize, VecFrameStack)):
-            raise ValueError(
-                f"DiscretePMP plans from the raw state q; received an env wrapped in "
-                f"{type(inner).__name__}, which changes the observations. Remove that wrapper."
-            )
-        inner = inner.venv
-    if isinstance(inner, DummyVecEnv):
-        for sub in inner.envs:
-            _reject_observation_wrappers(sub)
-    if isinstance(inner, VecEnv):
-        try:
-            unwrapped = inner.get_attr("unwrapped")[0]
-        except Exception as err:  # pragma: no cover - exotic VecEnvs
-            raise TypeError(f"could not read the problem of {type(inner).__name__}") from err
-    elif isinstance(inner, gym.Env):
-        _reject_observation_wrappers(inner)
-        unwrapped = inner.unwrapped
-    else:
-        raise TypeError(f"expected a gymnasium.Env or VecEnv; received {type(env).__name__}.")
-    problem = getattr(unwrapped, "problem", None)
-    if not isinstance(problem, ControlProblem):
-        raise TypeError(
-            f"DiscretePMP needs an env with a differentiable control problem "
-            f"(env.unwrapped.problem: ControlProblem with dynamics, running_cost, terminal_cost, "
-            f"time_grid); {type(unwrapped).__name__} has none. Use an id of pmp_agents.envs "
-            f"(e.g. 'LQR-uneven') or ControlEnv(YourProblem())."
-        )
+    problem = problem_of_env(env, "DiscretePMP")
     obs_shape = env.observation_space.shape
     n = problem.state_dim
     if obs_shape not in ((n,), (n + 1,)):
@@ -903,18 +854,6 @@ def _problem_of_env(env: Any) -> tuple[ControlProblem, bool]:
             f"observation space shape {obs_shape} is neither (n,)=({n},) nor (n+1,) with time."
         )
     return problem, obs_shape == (n + 1,)
-
-
-def _reject_observation_wrappers(env: Any) -> None:
-    """Refuse Gymnasium wrappers that change the observed state (normalising, stacking)."""
-    e = env
-    while isinstance(e, gym.Wrapper):
-        if isinstance(e, gym.ObservationWrapper) or "FrameStack" in type(e).__name__:
-            raise ValueError(
-                f"DiscretePMP plans from the raw state q; received an env wrapped in "
-                f"{type(e).__name__}, which changes the observations. Remove that wrapper."
-            )
-        e = e.env
 
 
 def _check_same_grid(saved_grid: Sequence[float], new: ControlProblem) -> None:
