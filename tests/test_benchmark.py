@@ -11,7 +11,6 @@ import json
 import numpy as np
 import pytest
 import torch
-from pmp_agents.envs import get_problem, rollout
 
 from pmp_agents.benchmark import harness
 from pmp_agents.benchmark.__main__ import main
@@ -27,6 +26,7 @@ from pmp_agents.benchmark.harness import (
     run_benchmark,
 )
 from pmp_agents.benchmark.report import render_markdown
+from pmp_agents.envs import get_problem, rollout
 
 
 class FakeHamiltonianModel:
