@@ -245,6 +245,9 @@ class ControlAffineHamiltonianNet(_Scaled):
     :param control_weights: ``R`` (length ``m``, all > 0).
     :param control_low: box lower bounds (length ``m``).
     :param control_high: box upper bounds (length ``m``).
+    :param linear_skip: add a linear path of the normalised ``q`` to the three heads
+        (``a(q) = W x + c + MLP(x)``, likewise ``B``, ``l₀``), so that a linearisation is
+        representable exactly (option; off by default).
     """
 
     def __init__(
@@ -256,12 +259,14 @@ class ControlAffineHamiltonianNet(_Scaled):
         control_weights: Sequence[float] = (1.0,),
         control_low: Sequence[float] = (-1.0,),
         control_high: Sequence[float] = (1.0,),
+        linear_skip: bool = False,
     ) -> None:
         super().__init__(state_dim)
         n, m = state_dim, control_dim
         self.control_dim = m
         # one MLP of q with three heads: a(q) [n], B(q) [n·m], l₀(q) [1]
         self.body = mlp(n, hidden, n + n * m + 1, activation)
+        self.skip = nn.Linear(n, n + n * m + 1) if linear_skip else None
         r = torch.as_tensor(control_weights, dtype=torch.float32).reshape(m)
         if not bool((r > 0).all()):
             raise ValueError(f"control_weights must be > 0; received {r.tolist()}.")
@@ -282,7 +287,11 @@ class ControlAffineHamiltonianNet(_Scaled):
 
     def parts(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(a(q) [B, n], B(q) [B, n, m], l₀(q) [B])``."""
-        return self._heads(self.body((q - self.q_shift) / self.q_scale))
+        x = (q - self.q_shift) / self.q_scale
+        out = self.body(x)
+        if self.skip is not None:
+            out = out + self.skip(x)
+        return self._heads(out)
 
     def _control(self, b: torch.Tensor) -> torch.Tensor:
         u = -0.5 * b / self.control_weights
@@ -322,6 +331,8 @@ class ControlAffineHamiltonianNet(_Scaled):
             z = act(pre)
             derivs.append(_activation_derivative(act, pre, z))
         out = torch.nn.functional.linear(z, linears[-1].weight, linears[-1].bias)
+        if self.skip is not None:
+            out = out + self.skip(x)
         a, b_mat, l0 = self._heads(out)
         b = torch.einsum("bnm,bn->bm", b_mat, p)
         u = self._control(b)
@@ -330,7 +341,10 @@ class ControlAffineHamiltonianNet(_Scaled):
         co_a = p * self.drift_scale
         co_b = (p[:, :, None] * u[:, None, :]) * self.input_scale[:, None]
         co_l = self.cost_scale.expand(q.shape[0], 1)
-        g = torch.cat([co_a, co_b.reshape(-1, n * m), co_l], 1) @ linears[-1].weight
+        co = torch.cat([co_a, co_b.reshape(-1, n * m), co_l], 1)
+        g = co @ linears[-1].weight
         for lin, d in zip(reversed(linears[:-1]), reversed(derivs)):
             g = (g * d) @ lin.weight
+        if self.skip is not None:
+            g = g + co @ self.skip.weight
         return g / self.q_scale, h_p

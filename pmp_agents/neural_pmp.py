@@ -323,6 +323,17 @@ class NeuralPMP(BaseAlgorithm):
     :param multiscale_noise: exploration and search noise with magnitudes log-uniform over
         three decades of the ``p`` scale (for problems whose optimal costates are far
         below the scale, e.g. CartPole).
+    :param closed_loop_replay: every this many iterations (after the warm-up; 0: off) roll
+        a batch of train states out in the *true* dynamics under the model's own controls
+        (``costate_feedback_midpoint`` plus uniform control noise of ``closed_loop_noise``
+        box half-widths) and store tuples at the visited states with the model's costates
+        and multi-scale costate probes: data where the controlled system lives.
+    :param closed_loop_noise: control noise of those rollouts (fraction of the box).
+    :param local_dynamics_fit: weight of a local tuple loss of the structured net
+        (``a + B u = f``, ``l₀ + R u² = l``) on states around the train states (5x their
+        spread) and the closed-loop states, at *uniform random* controls of the box and at
+        ``u = 0``, normalised by the spread of the local drift ``f(q, 0)`` and of ``l`` (not
+        the replay's, which falling flows dominate); 0: off.
     :param scale_controls: constant controls (fractions of the box) of the rollouts that set
         the ``q`` normalisation.
     :param probe_start_region: also store tuples at states around the train states (5x
@@ -421,6 +432,9 @@ class NeuralPMP(BaseAlgorithm):
         costate_bound: float = 6.0,
         probe_start_region: bool = False,
         multiscale_noise: bool = False,
+        closed_loop_replay: int = 0,
+        closed_loop_noise: float = 0.1,
+        local_dynamics_fit: float = 0.0,
         scale_controls: tuple[float, ...] = (0.0, 0.5, -0.5, 1.0, -1.0),
         act_search_rounds: int = 4,
         act_search_samples: int = 32,
@@ -552,6 +566,19 @@ class NeuralPMP(BaseAlgorithm):
         self.costate_bound = float(costate_bound)
         self.probe_start_region = bool(probe_start_region)
         self.multiscale_noise = bool(multiscale_noise)
+        if int(closed_loop_replay) != closed_loop_replay or closed_loop_replay < 0:
+            raise ValueError(
+                f"closed_loop_replay must be an integer >= 0 (0: off); received "
+                f"{closed_loop_replay!r}."
+            )
+        self.closed_loop_replay = int(closed_loop_replay)
+        self.closed_loop_noise = float(closed_loop_noise)
+        if not (math.isfinite(float(local_dynamics_fit)) and local_dynamics_fit >= 0):
+            raise ValueError(
+                f"local_dynamics_fit must be a finite weight >= 0; received {local_dynamics_fit!r}."
+            )
+        self.local_dynamics_fit = float(local_dynamics_fit)
+        self._local_memory: torch.Tensor | None = None
         self.scale_controls = tuple(float(c) for c in scale_controls)
         self.act_search_rounds = int(act_search_rounds)
         self.act_search_samples = int(act_search_samples)
@@ -605,6 +632,7 @@ class NeuralPMP(BaseAlgorithm):
             "_problem",
             "_env_problem",
             "_memory",
+            "_local_memory",
             "_pool",
             "_val_states",
             "_eval_states",
@@ -666,6 +694,7 @@ class NeuralPMP(BaseAlgorithm):
         self.policy.use_decoder_hamiltonian = "backward" in self._completed
         self._build_optimizers()
         self._memory: torch.Tensor | None = None
+        self._local_memory: torch.Tensor | None = None
         self._pool: torch.Tensor | None = None
         self._best: dict[str, Any] | None = None
         self._predict_warned = False
@@ -1107,6 +1136,18 @@ class NeuralPMP(BaseAlgorithm):
             p_probe = 3.0 * h.p_scale * mag * (torch.rand_like(q_probe) * 2 - 1)
             queries += self._push(q_probe, p_probe)
 
+        if (
+            getattr(self, "closed_loop_replay", 0) > 0
+            and not in_warmup
+            and (it - self.warmup_iterations) % self.closed_loop_replay == 0
+        ):
+            queries += self._closed_loop_push(q0)
+
+        if getattr(self, "local_dynamics_fit", 0.0) > 0 and hasattr(h, "parts"):
+            spread = self._pool.std(0)
+            pick = self._pool[torch.randint(0, self._pool.shape[0], (self.batch_size,))]
+            queries += self._push_local(pick + 5.0 * spread * torch.randn_like(pick))
+
         # P_φ step (through the flow of the frozen h_θ unless joint)
         if not in_warmup:
             for prm in h.parameters():
@@ -1183,6 +1224,8 @@ class NeuralPMP(BaseAlgorithm):
             for _ in range(self.gradient_steps):
                 value, grad, residual = self._hamiltonian_matching(h, self.gradient_matching)
                 loss_h = self.beta1 * value + self.gradient_matching * grad
+                if getattr(self, "_local_memory", None) is not None:
+                    loss_h = loss_h + self.local_dynamics_fit * self._local_dynamics_loss(h)
                 self._check_finite("the Hamiltonian-matching loss (β1 term)", loss_h, "forward")
                 pol.optimizer_hamiltonian.zero_grad()
                 loss_h.backward()
@@ -1193,6 +1236,89 @@ class NeuralPMP(BaseAlgorithm):
         for key, value in logs.items():
             self.logger.record_mean(key, value)
         return queries
+
+    def _closed_loop_push(self, q0: torch.Tensor) -> int:
+        """Tuples along the model's own closed loop in the true dynamics (option)."""
+        from pmp_agents.envs import rollout
+
+        pb = self._problem
+        pol = self.policy
+        lo, hi = pb.control_bounds(q0)
+        b, n = q0.shape
+        carry = {"q": q0.clone(), "p": torch.zeros_like(q0)}
+        seen_q, seen_p = [], []
+
+        def act(q: torch.Tensor, k: int, t: float) -> torch.Tensor:
+            kk = torch.full((b,), k, dtype=torch.long)
+            start = torch.full((b,), k == 0, dtype=torch.bool)
+            u, q_next, p_next = pol.control_step(
+                pb,
+                q.detach(),
+                kk,
+                carry["q"],
+                carry["p"],
+                start,
+                "costate_feedback_midpoint",
+                solver={**self._solver_kwargs(), "substeps": 1},
+            )
+            p_used = torch.where(start[:, None], pol.adjoint(q.detach()), carry["p"])
+            seen_q.append(q.detach())
+            seen_p.append(p_used.detach())
+            carry["q"], carry["p"] = q_next, p_next
+            noise = self.closed_loop_noise * (torch.rand_like(u) * 2 - 1) * (hi - lo) / 2
+            return torch.maximum(torch.minimum(u + noise, hi), lo)
+
+        with torch.no_grad():
+            rollout(pb, q0, policy=act, compute_eval=False)
+        qs, ps = torch.cat(seen_q), torch.cat(seen_p)
+        queries = 0
+        if getattr(self, "local_dynamics_fit", 0.0) > 0 and hasattr(pol.hamiltonian, "parts"):
+            queries += self._push_local(qs)
+        ok = torch.isfinite(ps).all(1)
+        qs, ps = qs[ok], ps[ok]
+        mag = _log_uniform((qs.shape[0], 1), qs.dtype)
+        probe = ps + pol.hamiltonian.p_scale * mag * torch.randn_like(ps)
+        return queries + self._push(torch.cat([qs, qs]), torch.cat([ps, probe]))
+
+    def _push_local(self, q: torch.Tensor) -> int:
+        """Store local dynamics tuples ``(q, u, f(q, u), l(q, u))`` at uniform random
+        controls (option ``local_dynamics_fit``); return the count."""
+        pb = self._problem
+        q = q.detach()
+        q = q[torch.isfinite(q).all(1)]
+        if self.bounded_replay:
+            h = self.policy.hamiltonian
+            q = q[(((q - h.q_shift) / h.q_scale).abs() < self.replay_bound).all(1)]
+        if q.shape[0] == 0:
+            return 0
+        lo, hi = pb.control_bounds(q)
+        u = lo + (hi - lo) * torch.rand(q.shape[0], pb.control_dim, dtype=q.dtype)
+        # and the same states at u = 0: their f sets the (drift) scale of the loss
+        q, u = torch.cat([q, q]), torch.cat([u, torch.zeros_like(u)])
+        with torch.no_grad():
+            f = pb.dynamics(q, u)
+            l_val = pb.running_cost(q, u)
+        items = torch.cat([q, u, f, l_val[:, None]], 1)
+        mem = self._local_memory
+        cap = max(self.buffer_size // 4, 1)
+        self._local_memory = (items if mem is None else torch.cat([mem, items]))[-cap:]
+        return int(q.shape[0])
+
+    def _local_dynamics_loss(self, net) -> torch.Tensor:
+        """Tuple loss of the structured net on the local memory, normalised locally."""
+        n, m = self._problem.state_dim, self._problem.control_dim
+        mem = self._local_memory
+        idx = torch.randint(0, mem.shape[0], (min(self.hamiltonian_batch_size, mem.shape[0]),))
+        b = mem[idx]
+        q, u, f, l_val = b[:, :n], b[:, n : n + m], b[:, n + m : 2 * n + m], b[:, 2 * n + m]
+        at_zero = (mem[:, n : n + m] == 0).all(1)
+        f_std = mem[at_zero, n + m : 2 * n + m].std(0)
+        s_f = f_std.clamp_min(1e-3 * float(f_std.max()) + 1e-12)
+        s_l = mem[:, 2 * n + m].std().clamp_min(1e-8)
+        a, b_mat, l0 = net.parts(q)
+        f_hat = a + torch.einsum("bnm,bm->bn", b_mat, u)
+        l_hat = l0 + (net.control_weights * u * u).sum(-1)
+        return self._loss(f_hat / s_f, f / s_f) + self._loss(l_hat / s_l, l_val / s_l)
 
     # ------------------------------------------------------------------ phase 2
     def _prepare_backward(self) -> None:

@@ -67,6 +67,7 @@ _ARCH_KEYS = (
     "encoder_logvar_hidden",
     "activation",
     "hamiltonian_structure",
+    "hamiltonian_linear_skip",
 )
 
 #: valid ``hamiltonian_structure`` values
@@ -105,6 +106,8 @@ class HamiltonianPolicy(BasePolicy):
     :param encoder_mean_hidden: hidden widths of the mean head.
     :param encoder_logvar_hidden: hidden widths of the log-variance head.
     :param activation: activation of every net (smooth: ``"tanh"`` default).
+    :param hamiltonian_linear_skip: give the control-affine ``h_θ``/``h_λ`` a linear skip
+        path of ``q`` (see :class:`~pmp_agents.nets.ControlAffineHamiltonianNet`).
     """
 
     def __init__(
@@ -122,6 +125,7 @@ class HamiltonianPolicy(BasePolicy):
         encoder_logvar_hidden: Sequence[int] = (8,),
         activation: str = "tanh",
         hamiltonian_structure: str = "mlp",
+        hamiltonian_linear_skip: bool = False,
         control_weights: Sequence[float] | None = None,
         **unused: Any,
     ) -> None:
@@ -154,6 +158,7 @@ class HamiltonianPolicy(BasePolicy):
                 control_weights,
                 action_space.low.astype(float).tolist(),
                 action_space.high.astype(float).tolist(),
+                linear_skip=hamiltonian_linear_skip,
             )
 
         self.hamiltonian = make_h()

@@ -101,6 +101,15 @@ def test_analytic_gradients_equal_autograd():
         ControlAffineHamiltonianNet(
             4, 1, (16, 16), control_weights=(0.5,), control_low=(-1.0,), control_high=(1.0,)
         ).double(),
+        ControlAffineHamiltonianNet(
+            4,
+            2,
+            (16,),
+            control_weights=(0.5, 2.0),
+            control_low=(-1.0, -2.0),
+            control_high=(1.0, 0.5),
+            linear_skip=True,
+        ).double(),
     ]
     for net in nets:
         n = net.state_dim

@@ -66,6 +66,37 @@ def test_phases_and_random_hamiltonian():
         model.learn(phase="sideways")
 
 
+def test_cartpole_local_fit_options_learn_the_local_drift():
+    """Linear skip + local dynamics loss + closed-loop replay (options): the structured
+    net's input matrix B(q) at test states gets much closer to the true ∂f/∂u."""
+    torch.set_num_threads(1)
+    kw = dict(TINY, forward_iterations=40, warmup_iterations=20, keep_best=False)
+    errs = []
+    for extra in (
+        {},
+        dict(
+            local_dynamics_fit=100.0,
+            closed_loop_replay=5,
+            policy_kwargs={"hamiltonian_linear_skip": True},
+        ),
+    ):
+        model = NeuralPMP("CartPole-cont", **kw, **extra).learn(phase="forward")
+        pb = model.problem
+        q = pb.sample_initial_states(64, "test", np.random.default_rng(1))
+        with torch.no_grad():
+            a, b_mat, _ = model.policy.hamiltonian.parts(q)
+        zero = torch.zeros(64, 1, dtype=q.dtype)
+        err_a = (a - pb.dynamics(q, zero)).pow(2).mean().sqrt()
+        err_b = (b_mat - pb.dynamics_jacobian_u(q, zero)).pow(2).mean().sqrt()
+        errs.append((float(err_a), float(err_b)))
+    assert model.policy.hamiltonian.skip is not None
+    assert model._local_memory is not None and model._local_memory.shape[1] == 4 + 1 + 4 + 1
+    # tiny budget: the input matrix B(q) (seen only through û in the replay) improves ~10x;
+    # the drift needs the full budget (findings notes)
+    assert errs[1][1] < 0.3 * errs[0][1], errs
+    assert errs[1][0] < 1.5 * errs[0][0], errs
+
+
 def test_backward_needs_forward():
     model = NeuralPMP("Pendulum-cont", **TINY)
     with pytest.raises(RuntimeError, match="needs a model that completed phase 1"):
