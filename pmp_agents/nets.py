@@ -246,8 +246,9 @@ class ControlAffineHamiltonianNet(_Scaled):
     :param control_low: box lower bounds (length ``m``).
     :param control_high: box upper bounds (length ``m``).
     :param linear_skip: add a linear path of the normalised ``q`` to the three heads
-        (``a(q) = W x + c + MLP(x)``, likewise ``B``, ``l₀``), so that a linearisation is
-        representable exactly (option; off by default).
+        (``a(q) = W (q − q_shift)/s + c + MLP(x)``, likewise ``B``, ``l₀``; ``W``, ``c``
+        start at zero, ``s = skip_scale``), so that a local linearisation is learned with
+        O(1) weights (option; off by default).
     """
 
     def __init__(
@@ -267,6 +268,12 @@ class ControlAffineHamiltonianNet(_Scaled):
         # one MLP of q with three heads: a(q) [n], B(q) [n·m], l₀(q) [1]
         self.body = mlp(n, hidden, n + n * m + 1, activation)
         self.skip = nn.Linear(n, n + n * m + 1) if linear_skip else None
+        if self.skip is not None:
+            # starts at zero; its input is scaled by ``skip_scale`` (the algorithm sets it to
+            # the spread of the train states, so that the local slopes are O(1) weights)
+            nn.init.zeros_(self.skip.weight)
+            nn.init.zeros_(self.skip.bias)
+            self.register_buffer("skip_scale", torch.ones(n))
         r = torch.as_tensor(control_weights, dtype=torch.float32).reshape(m)
         if not bool((r > 0).all()):
             raise ValueError(f"control_weights must be > 0; received {r.tolist()}.")
@@ -287,10 +294,9 @@ class ControlAffineHamiltonianNet(_Scaled):
 
     def parts(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(a(q) [B, n], B(q) [B, n, m], l₀(q) [B])``."""
-        x = (q - self.q_shift) / self.q_scale
-        out = self.body(x)
+        out = self.body((q - self.q_shift) / self.q_scale)
         if self.skip is not None:
-            out = out + self.skip(x)
+            out = out + self.skip((q - self.q_shift) / self.skip_scale)
         return self._heads(out)
 
     def _control(self, b: torch.Tensor) -> torch.Tensor:
@@ -332,7 +338,7 @@ class ControlAffineHamiltonianNet(_Scaled):
             derivs.append(_activation_derivative(act, pre, z))
         out = torch.nn.functional.linear(z, linears[-1].weight, linears[-1].bias)
         if self.skip is not None:
-            out = out + self.skip(x)
+            out = out + self.skip((q - self.q_shift) / self.skip_scale)
         a, b_mat, l0 = self._heads(out)
         b = torch.einsum("bnm,bn->bm", b_mat, p)
         u = self._control(b)
@@ -345,6 +351,7 @@ class ControlAffineHamiltonianNet(_Scaled):
         g = co @ linears[-1].weight
         for lin, d in zip(reversed(linears[:-1]), reversed(derivs)):
             g = (g * d) @ lin.weight
+        g = g / self.q_scale
         if self.skip is not None:
-            g = g + co @ self.skip.weight
-        return g / self.q_scale, h_p
+            g = g + (co @ self.skip.weight) / self.skip_scale
+        return g, h_p

@@ -259,7 +259,12 @@ class NeuralPMP(BaseAlgorithm):
     ``time_adjoint_feedback`` (``p = P(q_t, t)``, a time-conditioned adjoint net distilled
     from the flows), ``shooting_open_loop`` / ``shooting_costate_feedback`` (``p0`` from the
     acting-time search, then as above), each with ``u*`` at the left end of the interval
-    (the paper) or at its ``_midpoint``. Default ``shooting_costate_feedback_midpoint`` for
+    (the paper) or at its ``_midpoint``; ``resolving_costate_feedback_midpoint`` (MPC-like:
+    the search at ``k = 0``, then *every* interval ``act_refine_steps`` gradient steps on the
+    predicted cost-to-go from the observed state, warm-started at the carried ``p̂``;
+    ~30x slower; measured on CartPole-cont, 100 test states: with the exact ``h`` J 8.4e-4
+    vs 0.067 for re-running the search, with a learned ``h`` see the findings notes).
+    Default ``shooting_costate_feedback_midpoint`` for
     ``ours`` (the lowest measured J above; ``costate_feedback_midpoint`` is within 0.4 %
     and needs no search: use it for fast evaluation), ``open_loop`` for ``paper``.
 
@@ -341,6 +346,9 @@ class NeuralPMP(BaseAlgorithm):
     :param distill_steps: regression steps of ``P_φ`` / ``P(q, t)`` per iteration.
     :param act_search_rounds: rounds of the acting-time search (``shooting_*`` modes).
     :param act_search_samples: candidates per round of the acting-time search.
+    :param act_refine_steps: Adam steps on the predicted cost-to-go per control interval
+        of ``resolving_costate_feedback_midpoint``.
+    :param act_refine_lr: their learning rate (in ``p`` scales).
     :param hamiltonian_structure: ``"mlp"`` (paper), ``"control_affine"`` (see
         :class:`~pmp_agents.nets.ControlAffineHamiltonianNet`) or ``"auto"`` (ours:
         control-affine when the problem declares ``control_weights``).
@@ -382,6 +390,7 @@ class NeuralPMP(BaseAlgorithm):
         "shooting_open_loop_midpoint",
         "shooting_costate_feedback",
         "shooting_costate_feedback_midpoint",
+        "resolving_costate_feedback_midpoint",
     )
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = PRESETS
     policy: HamiltonianPolicy
@@ -438,6 +447,8 @@ class NeuralPMP(BaseAlgorithm):
         scale_controls: tuple[float, ...] = (0.0, 0.5, -0.5, 1.0, -1.0),
         act_search_rounds: int = 4,
         act_search_samples: int = 32,
+        act_refine_steps: int = 30,
+        act_refine_lr: float = 0.1,
         backward_budget_fraction: float = 0.025,
         eval_interval: int = 100,
         n_eval_states: int = 100,
@@ -582,6 +593,14 @@ class NeuralPMP(BaseAlgorithm):
         self.scale_controls = tuple(float(c) for c in scale_controls)
         self.act_search_rounds = int(act_search_rounds)
         self.act_search_samples = int(act_search_samples)
+        if int(act_refine_steps) != act_refine_steps or act_refine_steps < 1:
+            raise ValueError(
+                f"act_refine_steps must be a positive integer; received {act_refine_steps!r}."
+            )
+        if not (math.isfinite(float(act_refine_lr)) and act_refine_lr > 0):
+            raise ValueError(f"act_refine_lr must be > 0; received {act_refine_lr!r}.")
+        self.act_refine_steps = int(act_refine_steps)
+        self.act_refine_lr = float(act_refine_lr)
         self.act_search_seed = 0 if seed is None else int(seed)
         self._cost_queries = 0
         self.n_eval_states = int(n_eval_states)
@@ -803,6 +822,9 @@ class NeuralPMP(BaseAlgorithm):
         l0 = pb.running_cost(sub, zero).detach()
         for net in (self.policy.hamiltonian, self.policy.decoder_hamiltonian):
             net.h_scale.fill_(h_scale)
+            if getattr(net, "skip", None) is not None:
+                spread = pool.std(0)
+                net.skip_scale.copy_(spread.clamp_min(1e-3 * float(spread.max()) + 1e-12))
             if hasattr(net, "drift_scale"):
                 net.drift_scale.copy_(f0.std(0).clamp_min(1e-3 * float(f0.std(0).max()) + 1e-12))
                 net.input_scale.copy_(fu.clamp_min(1e-3 * float(fu.max()) + 1e-12))
@@ -1664,6 +1686,9 @@ class NeuralPMP(BaseAlgorithm):
         p_hat = torch.as_tensor(st[:, 1 + n :]).clone()
         start_t = torch.as_tensor(start)
         mode = self.control_mode
+        resolving = mode.startswith("resolving_")
+        if resolving:
+            mode = "shooting_" + mode[len("resolving_") :]
         if mode.startswith("shooting_"):
             mode = mode[len("shooting_") :]
             if bool(start_t.any()):
@@ -1685,6 +1710,10 @@ class NeuralPMP(BaseAlgorithm):
                 )
                 q_hat[rows], p_hat[rows] = q_obs[rows], best_p
                 start_t = torch.zeros_like(start_t)
+        if resolving:
+            for k_val in np.unique(k).tolist():
+                rows = torch.as_tensor(k == k_val)
+                p_hat[rows] = self._refine_costate(q_obs[rows], p_hat[rows], int(k_val))
         u, q_next, p_next = self.policy.control_step(
             pb,
             q_obs,
@@ -1708,6 +1737,32 @@ class NeuralPMP(BaseAlgorithm):
         if single:
             actions = actions[0]
         return actions, new_state
+
+    def _refine_costate(self, q: torch.Tensor, p: torch.Tensor, k0: int) -> torch.Tensor:
+        """Adam steps on ``p`` (in ``p`` scales) of the predicted cost-to-go from ``t_{k0}``
+        along the acting Hamiltonian's flow; returns the refined ``p [B, n]``."""
+        h = self.policy.acting_hamiltonian
+        scale = h.p_scale
+        z = (p / scale).detach().clone().requires_grad_(True)
+        opt = torch.optim.Adam([z], lr=self.act_refine_lr)
+        best_z = z.detach().clone()
+        best_j = torch.full((q.shape[0],), math.inf, dtype=q.dtype)
+        for prm in h.parameters():
+            prm.requires_grad_(False)
+        try:
+            with torch.enable_grad():
+                for _ in range(self.act_refine_steps + 1):
+                    j, _ = self._predicted_cost(h, q, z * scale, True, k0)
+                    ok = torch.isfinite(j) & (j < best_j)
+                    best_j = torch.where(ok, j.detach(), best_j)
+                    best_z = torch.where(ok[:, None], z.detach(), best_z)
+                    opt.zero_grad()
+                    torch.where(torch.isfinite(j), j, torch.zeros_like(j)).sum().backward()
+                    opt.step()
+        finally:
+            for prm in h.parameters():
+                prm.requires_grad_(True)
+        return best_z * scale
 
     # ------------------------------------------------------------------ save / load
     @classmethod

@@ -111,6 +111,10 @@ def test_analytic_gradients_equal_autograd():
             linear_skip=True,
         ).double(),
     ]
+    with torch.no_grad():  # the skip path starts at zero: give it weights and a scale
+        nets[-1].skip.weight.normal_()
+        nets[-1].skip.bias.normal_()
+        nets[-1].skip_scale.uniform_(0.1, 1.0)
     for net in nets:
         n = net.state_dim
         net.set_scales(torch.randn(n), torch.rand(n) + 0.5, torch.rand(n) + 0.5)

@@ -68,7 +68,7 @@ def test_phases_and_random_hamiltonian():
 
 def test_cartpole_local_fit_options_learn_the_local_drift():
     """Linear skip + local dynamics loss + closed-loop replay (options): the structured
-    net's input matrix B(q) at test states gets much closer to the true ∂f/∂u."""
+    net's drift a(q) and input matrix B(q) at test states get closer to the true f."""
     torch.set_num_threads(1)
     kw = dict(TINY, forward_iterations=40, warmup_iterations=20, keep_best=False)
     errs = []
@@ -91,10 +91,10 @@ def test_cartpole_local_fit_options_learn_the_local_drift():
         errs.append((float(err_a), float(err_b)))
     assert model.policy.hamiltonian.skip is not None
     assert model._local_memory is not None and model._local_memory.shape[1] == 4 + 1 + 4 + 1
-    # tiny budget: the input matrix B(q) (seen only through û in the replay) improves ~10x;
-    # the drift needs the full budget (findings notes)
-    assert errs[1][1] < 0.3 * errs[0][1], errs
-    assert errs[1][0] < 1.5 * errs[0][0], errs
+    # tiny budget (40 iterations): drift error 0.50 -> 0.20, B error 7.8 -> 4.8; the full
+    # budget reaches 0.8 % / 0.25 % (findings notes)
+    assert errs[1][0] < 0.6 * errs[0][0], errs
+    assert errs[1][1] < 0.8 * errs[0][1], errs
 
 
 def test_backward_needs_forward():
@@ -206,6 +206,21 @@ def test_every_control_mode_acts_in_closed_loop(trained_tiny):
         u = res.controls
         assert u.shape == (6, 20, 1) and bool(torch.isfinite(res.total_cost).all()), mode
         assert bool((u.abs() <= 2.0 + 1e-9).all()), mode
+
+
+def test_resolving_refinement_never_raises_the_predicted_cost(trained_tiny):
+    model = trained_tiny
+    pb = model.problem
+    q = pb.sample_initial_states(5, "test", np.random.default_rng(2))
+    h = model.policy.acting_hamiltonian
+    with torch.no_grad():
+        p = model.policy.adjoint(q)
+    for k0 in (0, 7):
+        j0, _ = model._predicted_cost(h, q, p, False, k0)
+        p_new = model._refine_costate(q, p, k0)
+        j1, _ = model._predicted_cost(h, q, p_new, False, k0)
+        assert bool((j1 <= j0 + 1e-12).all()) and bool((j1 < j0).any()), (j0, j1)
+    assert all(prm.requires_grad for prm in h.parameters())
 
 
 def test_open_loop_follows_the_learned_flow():
