@@ -260,10 +260,11 @@ class NeuralPMP(BaseAlgorithm):
     from the flows), ``shooting_open_loop`` / ``shooting_costate_feedback`` (``p0`` from the
     acting-time search, then as above), each with ``u*`` at the left end of the interval
     (the paper) or at its ``_midpoint``; ``resolving_costate_feedback_midpoint`` (MPC-like:
-    the search at ``k = 0``, then *every* interval ``act_refine_steps`` gradient steps on the
+    ``p̂ ← P_φ(q0)``, then *every* interval ``act_refine_steps`` Adam steps on the
     predicted cost-to-go from the observed state, warm-started at the carried ``p̂``;
-    ~30x slower; measured on CartPole-cont, 100 test states: with the exact ``h`` J 8.4e-4
-    vs 0.067 for re-running the search, with a learned ``h`` see the findings notes).
+    ~30x slower; measured on CartPole-cont, 100 test states: with the exact ``h`` J 1.8e-3
+    (re-running the CEM search every interval instead: 0.067), with the learned ``h`` of
+    ``local_dynamics_fit=1000`` + linear skip 0.90; see the findings notes).
     Default ``shooting_costate_feedback_midpoint`` for
     ``ours`` (the lowest measured J above; ``costate_feedback_midpoint`` is within 0.4 %
     and needs no search: use it for fast evaluation), ``open_loop`` for ``paper``.
@@ -1688,7 +1689,13 @@ class NeuralPMP(BaseAlgorithm):
         mode = self.control_mode
         resolving = mode.startswith("resolving_")
         if resolving:
-            mode = "shooting_" + mode[len("resolving_") :]
+            mode = mode[len("resolving_") :]
+            if bool(start_t.any()):
+                rows = start_t
+                with torch.no_grad():
+                    init = self.policy.initial_costate(q_obs[rows], deterministic, self._grid)
+                q_hat[rows], p_hat[rows] = q_obs[rows], init
+                start_t = torch.zeros_like(start_t)
         if mode.startswith("shooting_"):
             mode = mode[len("shooting_") :]
             if bool(start_t.any()):
