@@ -20,16 +20,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ProgressBarCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.type_aliases import MaybeCallback
-from stable_baselines3.common.vec_env import (
-    DummyVecEnv,
-    VecEnv,
-    VecEnvWrapper,
-    VecFrameStack,
-    VecNormalize,
-)
 
+from pmp_agents._sb3_common import REQUIRED_PROBLEM_MEMBERS, TimestepProgressBar, problem_of_env
 from pmp_agents.envs import ENV_IDS, ControlProblem, resolve_problem
 from pmp_agents.flows import hamiltonian_flow, validate_solver
 from pmp_agents.policies import HamiltonianPolicy, default_architecture
@@ -38,25 +32,6 @@ __all__ = ["NeuralPMP", "PRESETS", "REQUIRED_PROBLEM_MEMBERS"]
 
 SelfNeuralPMP = TypeVar("SelfNeuralPMP", bound="NeuralPMP")
 
-#: members a control problem must offer (SPEC §2); checked on construction
-REQUIRED_PROBLEM_MEMBERS = (
-    "state_dim",
-    "control_dim",
-    "horizon",
-    "dt",
-    "time_grid",
-    "dynamics",
-    "running_cost",
-    "terminal_cost",
-    "terminal_cost_grad",
-    "optimal_control",
-    "eval_cost",
-    "sample_initial_states",
-    "integrate_interval",
-    "clip_control",
-    "config",
-    "spec_id",
-)
 
 #: hyper-parameter presets; ``NeuralPMP(..., preset=...)`` fills every unset argument
 PRESETS: dict[str, dict[str, Any]] = {
@@ -124,69 +99,9 @@ _FORMAT_KEY = "neural_pmp_format"
 _FORMAT_VERSION = 1
 
 
-class _TimestepProgressBar(ProgressBarCallback):
-    """SB3's progress bar, advanced by the timesteps of each NeuralPMP iteration."""
-
-    def _on_training_start(self) -> None:
-        super()._on_training_start()
-        self._last = self.model.num_timesteps
-
-    def _on_step(self) -> bool:
-        self.pbar.update(self.model.num_timesteps - self._last)
-        self._last = self.model.num_timesteps
-        return True
-
-
 def _problem_from_env(env: Any) -> ControlProblem:
     """The control problem behind a (vectorised, wrapped) env, or a clear error."""
-    if isinstance(env, VecEnv):
-        wrapper = env
-        while isinstance(wrapper, VecEnvWrapper):
-            if isinstance(wrapper, (VecNormalize, VecFrameStack)):
-                raise ValueError(
-                    f"received an env wrapped in {type(wrapper).__name__}, which changes the "
-                    "observed state q; NeuralPMP needs the raw state (its nets act on the "
-                    "control problem's q and it normalises internally). To fix, pass the env "
-                    "without that wrapper."
-                )
-            wrapper = wrapper.venv
-        if isinstance(wrapper, DummyVecEnv):
-            for inner in wrapper.envs:
-                _reject_observation_wrappers(inner)
-        try:
-            problems = env.get_attr("problem")
-        except AttributeError:
-            problems = [None]
-        problem = problems[0]
-    else:
-        _reject_observation_wrappers(env)
-        problem = getattr(getattr(env, "unwrapped", env), "problem", None)
-    if problem is None:
-        raise TypeError(
-            f"the env {env!r} has no control problem: NeuralPMP needs `env.unwrapped.problem` "
-            f"with members {', '.join(REQUIRED_PROBLEM_MEMBERS)} (missing: all). To fix, use "
-            f"one of the ids {', '.join(ENV_IDS)} or wrap your problem: "
-            "pmp_agents.ControlEnv(MyProblem())."
-        )
-    missing = [m for m in REQUIRED_PROBLEM_MEMBERS if not hasattr(problem, m)]
-    if missing:
-        raise TypeError(
-            f"the env's problem {type(problem).__name__} lacks the control-problem members "
-            f"{missing}; NeuralPMP needs {', '.join(REQUIRED_PROBLEM_MEMBERS)}. To fix, "
-            "subclass pmp_agents.ControlProblem (it supplies defaults for most of them)."
-        )
-    return problem
-
-
-def _reject_observation_wrappers(env: Any) -> None:
-    e = env
-    while isinstance(e, gym.Wrapper):
-        if isinstance(e, gym.ObservationWrapper) or "FrameStack" in type(e).__name__:
-            raise ValueError(
-                f"received an env wrapped in {type(e).__name__}, which changes the observed "
-                "state q; NeuralPMP needs the raw state. To fix, remove that wrapper."
-            )
-        e = e.env
+    return problem_of_env(env, "NeuralPMP")
 
 
 def _log_uniform(
@@ -1446,7 +1361,7 @@ class NeuralPMP(BaseAlgorithm):
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
         cb = super()._init_callback(callback, progress_bar=False)
         if progress_bar:
-            cb = CallbackList([cb, _TimestepProgressBar()])
+            cb = CallbackList([cb, TimestepProgressBar()])
             cb.init_callback(self)
         return cb
 
