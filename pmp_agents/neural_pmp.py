@@ -26,6 +26,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from pmp_agents._sb3_common import REQUIRED_PROBLEM_MEMBERS, TimestepProgressBar, problem_of_env
 from pmp_agents.envs import ENV_IDS, ControlProblem, resolve_problem
 from pmp_agents.flows import hamiltonian_flow, validate_solver
+from pmp_agents.sweep import solve_extremal
 from pmp_agents.policies import HamiltonianPolicy, default_architecture
 
 __all__ = ["NeuralPMP", "PRESETS", "REQUIRED_PROBLEM_MEMBERS"]
@@ -58,6 +59,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "keep_best": False,
         "control_mode": "open_loop",
         "hamiltonian_structure": "mlp",
+        "hamiltonian_linear_skip": False,
+        "local_dynamics_fit": 0.0,
         "forward_iterations": 600,
         "backward_iterations": 300,
         "warmup_iterations": 0,
@@ -84,8 +87,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "init_decoder_from_phase1": True,
         "train_decoder_hamiltonian": False,
         "keep_best": True,
-        "control_mode": "shooting_costate_feedback_midpoint",
+        "control_mode": "sweep_feedback_midpoint",
         "hamiltonian_structure": "auto",
+        "hamiltonian_linear_skip": True,
+        "local_dynamics_fit": 1000.0,
         "forward_iterations": 400,
         "backward_iterations": 150,
         "warmup_iterations": 100,
@@ -307,6 +312,8 @@ class NeuralPMP(BaseAlgorithm):
         "shooting_costate_feedback",
         "shooting_costate_feedback_midpoint",
         "resolving_costate_feedback_midpoint",
+        "sweep_feedback",
+        "sweep_feedback_midpoint",
     )
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = PRESETS
     policy: HamiltonianPolicy
@@ -359,12 +366,14 @@ class NeuralPMP(BaseAlgorithm):
         multiscale_noise: bool = False,
         closed_loop_replay: int = 0,
         closed_loop_noise: float = 0.1,
-        local_dynamics_fit: float = 0.0,
+        local_dynamics_fit: float | None = None,
         scale_controls: tuple[float, ...] = (0.0, 0.5, -0.5, 1.0, -1.0),
         act_search_rounds: int = 4,
         act_search_samples: int = 32,
         act_refine_steps: int = 30,
         act_refine_lr: float = 0.1,
+        act_sweep_substeps: int | None = None,
+        act_sweep_iterations: int = 12,
         backward_budget_fraction: float = 0.025,
         eval_interval: int = 100,
         n_eval_states: int = 100,
@@ -440,6 +449,7 @@ class NeuralPMP(BaseAlgorithm):
             "keep_best": keep_best,
             "control_mode": control_mode,
             "hamiltonian_structure": hamiltonian_structure,
+            "local_dynamics_fit": local_dynamics_fit,
             "forward_iterations": forward_iterations,
             "backward_iterations": backward_iterations,
             "warmup_iterations": warmup_iterations,
@@ -500,11 +510,10 @@ class NeuralPMP(BaseAlgorithm):
             )
         self.closed_loop_replay = int(closed_loop_replay)
         self.closed_loop_noise = float(closed_loop_noise)
-        if not (math.isfinite(float(local_dynamics_fit)) and local_dynamics_fit >= 0):
-            raise ValueError(
-                f"local_dynamics_fit must be a finite weight >= 0; received {local_dynamics_fit!r}."
-            )
-        self.local_dynamics_fit = float(local_dynamics_fit)
+        ldf = self.local_dynamics_fit
+        if not (math.isfinite(float(ldf)) and ldf >= 0):
+            raise ValueError(f"local_dynamics_fit must be a finite weight >= 0; received {ldf!r}.")
+        self.local_dynamics_fit = float(ldf)
         self._local_memory: torch.Tensor | None = None
         self.scale_controls = tuple(float(c) for c in scale_controls)
         self.act_search_rounds = int(act_search_rounds)
@@ -518,6 +527,17 @@ class NeuralPMP(BaseAlgorithm):
         self.act_refine_steps = int(act_refine_steps)
         self.act_refine_lr = float(act_refine_lr)
         self.act_search_seed = 0 if seed is None else int(seed)
+        for name, value in (
+            ("act_sweep_substeps", 1 if act_sweep_substeps is None else act_sweep_substeps),
+            ("act_sweep_iterations", act_sweep_iterations),
+        ):
+            if int(value) != value or value < 1:
+                raise ValueError(
+                    f"{name} must be a positive integer{' or None' if 'sub' in name else ''}; "
+                    f"received {value!r}."
+                )
+        self.act_sweep_substeps = None if act_sweep_substeps is None else int(act_sweep_substeps)
+        self.act_sweep_iterations = int(act_sweep_iterations)
         self._cost_queries = 0
         self.n_eval_states = int(n_eval_states)
         self._control_mode = "open_loop"
@@ -621,6 +641,7 @@ class NeuralPMP(BaseAlgorithm):
         if structure == "control_affine":
             arch["hamiltonian_hidden"] = (32, 32)
             arch["control_weights"] = [float(r) for r in pb.control_weights]
+            arch["hamiltonian_linear_skip"] = bool(getattr(self, "hamiltonian_linear_skip", False))
         arch.update(self.policy_kwargs)
         self.policy = self.policy_class(
             self.observation_space, self.action_space, self.lr_schedule, state_dim=n, **arch
@@ -1562,15 +1583,20 @@ class NeuralPMP(BaseAlgorithm):
             raise ValueError("observation contains nan/inf.")
         b = obs.shape[0]
         n_steps = pb.num_steps
+        sweep = self.control_mode.startswith("sweep_")
+        width = 1 + n_steps * (2 * n + n * n) if sweep else 1 + 2 * n
         if state is None:
-            st = np.zeros((b, 1 + 2 * n))
+            st = np.zeros((b, width))
             start = np.ones(b, dtype=bool)
         else:
             st = np.asarray(state, dtype=np.float64)
-            if st.shape != (b, 1 + 2 * n):
+            if st.shape != (b, width):
+                layout = "k, q̂_k, p̂_k, S_k for every k" if sweep else "k, q̂, p̂"
                 raise ValueError(
-                    f"state must have shape [{b}, {1 + 2 * n}] (rows k, q̂, p̂ as returned by "
-                    f"predict); received {st.shape}. Pass state=None to start episodes."
+                    f"state must have shape [{b}, {width}] in control_mode "
+                    f"{self.control_mode!r} (rows {layout} as returned by predict); received "
+                    f"{st.shape}. Pass state=None to start episodes (the state of another "
+                    "control mode cannot be continued)."
                 )
             start = np.zeros(b, dtype=bool)
         if episode_start is not None:
@@ -1598,6 +1624,9 @@ class NeuralPMP(BaseAlgorithm):
                 )
                 self._predict_warned = True
         q_obs = torch.as_tensor(obs[:, :n], dtype=torch.float64)
+        if sweep:
+            actions, new_state = self._predict_sweep(q_obs, k, st, start, deterministic)
+            return (actions[0] if single else actions), new_state
         q_hat = torch.as_tensor(st[:, 1 : 1 + n]).clone()
         p_hat = torch.as_tensor(st[:, 1 + n :]).clone()
         start_t = torch.as_tensor(start)
@@ -1658,6 +1687,114 @@ class NeuralPMP(BaseAlgorithm):
             )
         if single:
             actions = actions[0]
+        return actions, new_state
+
+    def _sweep_times(self) -> tuple[torch.Tensor, int]:
+        """The fine grid of the act-time sweep ``[N·s + 1]`` and ``s`` (nodes per interval)."""
+        s = self.act_sweep_substeps or int(getattr(self._problem, "substeps", 1) or 1)
+        g = self._grid
+        frac = torch.arange(s, dtype=g.dtype) / s
+        inner = g[:-1, None] + (g[1:] - g[:-1])[:, None] * frac[None]
+        return torch.cat([inner.reshape(-1), g[-1:]]), s
+
+    def plan_extremal(
+        self, q0: torch.Tensor, deterministic: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The extremal of the acting Hamiltonian from ``q0`` and its feedback gains.
+
+        Solves ``q̇ = ∂h/∂p, ṗ = −∂h/∂q, q(0) = q0, p(T) = ∇g(q(T))`` for the learned ``h``
+        by Newton with a Riccati sweep (:func:`pmp_agents.sweep.solve_extremal`, implicit
+        midpoint on ``act_sweep_substeps`` nodes per control interval) from two starts,
+        the zero costate and the flow of ``P_φ(q0)``, and keeps per state the converged
+        solution with the lowest predicted cost ``Ĵ = Σ τ l(q̂, u(q̂, p̂)) + g(q̂_T)``.
+        States where no start converges fall back to the flow of ``P_φ(q0)`` with zero gain
+        (i.e. plain costate feedback).
+
+        :param q0: ``[B, n]`` initial states.
+        :return: ``(q̂ [B, N, n], p̂ [B, N, n], S [B, N, n, n], Ĵ [B])`` at the control times
+            ``t_0 … t_{N−1}``; ``S_k = ∂p/∂q`` is the neighbouring-extremal gain.
+        """
+        pb = self._problem
+        h = self.policy.acting_hamiltonian
+        q0 = torch.as_tensor(q0, dtype=torch.float64)
+        b, n = q0.shape
+        times, s = self._sweep_times()
+        tau = times[1:] - times[:-1]
+        cost = self._cost_along_flow(h)
+        with torch.no_grad():
+            p_init = self.policy.initial_costate(q0, deterministic, self._grid)
+            fl = hamiltonian_flow(
+                h, q0, p_init, times, create_graph=False, substeps=1, **self._solver_kwargs()
+            )
+        bound = 1e6
+        flow_q = torch.nan_to_num(fl.q, nan=0.0).clamp(-bound, bound)
+        flow_p = torch.nan_to_num(fl.p, nan=0.0).clamp(-bound, bound)
+        best = None
+        for guess in ((None, None), (flow_q, flow_p)):
+            ex = solve_extremal(
+                h, pb.terminal_cost, q0, times, *guess, max_iter=self.act_sweep_iterations
+            )
+            with torch.no_grad():
+                qm = 0.5 * (ex.q[:, 1:] + ex.q[:, :-1]).reshape(-1, n)
+                pm = 0.5 * (ex.p[:, 1:] + ex.p[:, :-1]).reshape(-1, n)
+                run = (cost(qm, pm).reshape(b, -1) * tau).sum(1)
+                j = run + pb.terminal_cost(ex.q[:, -1])
+            self._cost_queries += b * (len(tau) + 1)
+            j = torch.where(ex.converged & torch.isfinite(j), j, torch.full_like(j, math.inf))
+            if best is None:
+                best = [ex.q, ex.p, ex.gain, j]
+            else:
+                better = j < best[3]
+                for i, new in enumerate((ex.q, ex.p, ex.gain, j)):
+                    shape = (-1,) + (1,) * (new.ndim - 1)
+                    best[i] = torch.where(better.reshape(shape), new, best[i])
+        q_hat, p_hat, gain, j = best
+        failed = ~torch.isfinite(j)
+        if bool(failed.any()):
+            q_hat = torch.where(failed[:, None, None], flow_q, q_hat)
+            p_hat = torch.where(failed[:, None, None], flow_p, p_hat)
+            gain = torch.where(failed[:, None, None, None], torch.zeros_like(gain), gain)
+        nodes = torch.arange(self._problem.num_steps) * s
+        return q_hat[:, nodes], p_hat[:, nodes], gain[:, nodes], j
+
+    def _predict_sweep(self, q_obs, k, st, start, deterministic):
+        """``predict`` of the ``sweep_feedback`` modes: plan at episode starts, then apply
+        the neighbouring-extremal costate ``p = p̂_k + S_k (q − q̂_k)`` at the observed
+        state (``u*`` at the left end or, ``_midpoint``, half an interval along the flow)."""
+        pb = self._problem
+        n, n_steps = pb.state_dim, pb.num_steps
+        b = q_obs.shape[0]
+        plan = torch.as_tensor(st[:, 1:]).reshape(b, n_steps, 2 * n + n * n).clone()
+        if start.any():
+            rows = torch.as_tensor(start)
+            q_hat, p_hat, gain, _ = self.plan_extremal(q_obs[rows], deterministic)
+            plan[rows] = torch.cat([q_hat, p_hat, gain.reshape(*gain.shape[:2], n * n)], -1)
+        kk = torch.as_tensor(k)
+        now = plan[torch.arange(b), kk]
+        q_k, p_k, s_k = now[:, :n], now[:, n : 2 * n], now[:, 2 * n :].reshape(b, n, n)
+        p_fb = p_k + (s_k @ (q_obs - q_k)[..., None])[..., 0]
+        mode = "costate_feedback" + ("_midpoint" if self.control_mode.endswith("_midpoint") else "")
+        u, _, _ = self.policy.control_step(
+            pb,
+            q_obs,
+            kk,
+            q_obs,
+            p_fb,
+            torch.zeros(b, dtype=torch.bool),
+            mode,
+            deterministic=deterministic,
+            solver={**self._solver_kwargs(), "substeps": 1},
+        )
+        actions = u.numpy().astype(np.float32)
+        if not np.all(np.isfinite(actions)):
+            raise FloatingPointError(
+                "NeuralPMP.predict produced non-finite controls (the planned extremal or the "
+                "learned flow diverged); retrain with a lower learning rate or try "
+                "control_mode='costate_feedback_midpoint'."
+            )
+        new_state = np.concatenate(
+            [(k + 1)[:, None].astype(np.float64), plan.reshape(b, -1).numpy()], 1
+        )
         return actions, new_state
 
     def _refine_costate(self, q: torch.Tensor, p: torch.Tensor, k0: int) -> torch.Tensor:

@@ -179,6 +179,7 @@ class HamiltonianPolicy(BasePolicy):
             "encoder_logvar_hidden": tuple(encoder_logvar_hidden),
             "activation": activation,
             "hamiltonian_structure": hamiltonian_structure,
+            "hamiltonian_linear_skip": bool(hamiltonian_linear_skip),
             "control_weights": None if control_weights is None else list(control_weights),
         }
         # set by the algorithm: the acting Hamiltonian ("phase1" -> h_θ, "phase2" -> h_λ)

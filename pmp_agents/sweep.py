@@ -1,0 +1,261 @@
+"""Newton solve of the PMP two-point boundary-value problem with a Riccati sweep.
+
+For a reduced Hamiltonian ``h(q, p)`` the PMP extremals solve
+
+    q̇ = ∂h/∂p,   ṗ = −∂h/∂q,   q(0) = q0,   p(T) = ∇g(q(T)).
+
+Shooting (integrating forward from a guessed ``p0``) is ill-conditioned when the flow has
+an unstable mode: on CartPole-cont a costate error grows like e^{3.9 t}, so a ``p0`` found by
+search is never good enough to steer the pole. This module solves the boundary-value
+problem instead, the way trajectory optimisers do (quasilinearisation, Bryson & Ho §6):
+
+1. discretise the Hamiltonian system with the implicit midpoint rule (symplectic, second
+   order) on a time grid ``t_0 < … < t_M``:
+   ``z_{j+1} − z_j = τ_j · 𝕁 ∇h((z_j + z_{j+1})/2)``, ``z = (q, p)``, ``𝕁 = [[0, I], [−I, 0]]``;
+2. Newton on these equations plus the two boundary conditions. Each Newton step is a
+   *linear* two-point problem; it is solved by a backward Riccati sweep
+   ``δp_j = S_j δq_j + v_j`` from ``δp_M = ∇²g δq_M + (∇g − p_M)`` and a forward pass.
+   The sweep never integrates the unstable mode forward open loop, so it is well
+   conditioned where shooting is not; a per-trajectory backtracking step keeps it robust
+   far from the solution.
+
+At the solution, ``S_j = ∂p/∂q`` along the extremal is the **neighbouring-extremal
+feedback gain**: a state that drifts off the planned extremal by ``δq`` gets the costate
+``p̂_j + S_j δq`` of the neighbouring extremal (the PMP analogue of time-varying LQR),
+which is what :class:`~pmp_agents.NeuralPMP`'s ``sweep_feedback`` control modes apply.
+
+Everything is batched over trajectories and needs only ``h`` (twice differentiable by
+autograd) and ``g``; the learned ``h_θ`` of NeuralPMP and a problem's exact reduced
+Hamiltonian are both accepted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["Extremal", "hamiltonian_hessian", "solve_extremal"]
+
+Hamiltonian = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class Extremal:
+    """Result of :func:`solve_extremal` (no autograd graph).
+
+    ``q``, ``p`` ``[B, M+1, n]`` on the time grid; ``gain [B, M+1, n, n]`` the
+    neighbouring-extremal gains ``S_j = ∂p_j/∂q_j``; ``residual [B]`` the max-abs residual
+    of the discrete equations and boundary conditions; ``converged [B]`` bool
+    (``residual ≤ tol``); ``iterations`` Newton iterations run.
+    """
+
+    q: torch.Tensor
+    p: torch.Tensor
+    gain: torch.Tensor
+    residual: torch.Tensor
+    converged: torch.Tensor
+    iterations: int
+
+
+def _gradient(h: Hamiltonian, z: torch.Tensor, n: int) -> torch.Tensor:
+    """``∇h [P, 2n]`` at points ``z = (q, p) [P, 2n]``."""
+    with torch.enable_grad():
+        zz = z.detach().requires_grad_(True)
+        (grad,) = torch.autograd.grad(h(zz[:, :n], zz[:, n:]).sum(), zz)
+    return grad
+
+
+def hamiltonian_hessian(
+    h: Hamiltonian, q: torch.Tensor, p: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradient and Hessian of ``h`` with respect to ``z = (q, p)``.
+
+    :param h: ``h(q [P, n], p [P, n]) -> [P]``, twice differentiable.
+    :param q: ``[P, n]``.
+    :param p: ``[P, n]``.
+    :return: ``(∇h [P, 2n], ∇²h [P, 2n, 2n])`` (detached); rows ``P`` are independent, so
+        one backward pass per Hessian row serves the whole batch.
+    """
+    n = q.shape[1]
+    with torch.enable_grad():
+        z = torch.cat([q, p], 1).detach().requires_grad_(True)
+        (grad,) = torch.autograd.grad(h(z[:, :n], z[:, n:]).sum(), z, create_graph=True)
+        rows = []
+        for i in range(2 * n):
+            (row,) = torch.autograd.grad(
+                grad[:, i].sum(), z, retain_graph=i < 2 * n - 1, allow_unused=True
+            )
+            rows.append(torch.zeros_like(z) if row is None else row)
+    return grad.detach(), torch.stack(rows, 1).detach()
+
+
+def _terminal(g: Callable[[torch.Tensor], torch.Tensor], q_t: torch.Tensor):
+    """``(∇g [B, n], ∇²g [B, n, n])`` at ``q_t [B, n]``."""
+    n = q_t.shape[1]
+    with torch.enable_grad():
+        x = q_t.detach().requires_grad_(True)
+        (grad,) = torch.autograd.grad(g(x).sum(), x, create_graph=True)
+        rows = []
+        for i in range(n):
+            if grad.requires_grad:
+                (row,) = torch.autograd.grad(
+                    grad[:, i].sum(), x, retain_graph=True, allow_unused=True
+                )
+            else:  # g linear in q
+                row = None
+            rows.append(torch.zeros_like(x) if row is None else row)
+    return grad.detach(), torch.stack(rows, 1).detach()
+
+
+def _residuals(h, g_grad_fn, q, p, tau, n):
+    """Discrete residuals ``r [B, M, 2n]`` and terminal residual ``p_M − ∇g(q_M) [B, n]``."""
+    b, m1, _ = q.shape
+    zm = torch.cat([0.5 * (q[:, 1:] + q[:, :-1]), 0.5 * (p[:, 1:] + p[:, :-1])], -1)
+    grad = _gradient(h, zm.reshape(-1, 2 * n), n).reshape(b, m1 - 1, 2 * n)
+    flow = torch.cat([grad[..., n:], -grad[..., :n]], -1)  # 𝕁 ∇h
+    dz = torch.cat([q[:, 1:] - q[:, :-1], p[:, 1:] - p[:, :-1]], -1)
+    return dz - tau[None, :, None] * flow, p[:, -1] - g_grad_fn(q[:, -1])
+
+
+def _max_abs(r: torch.Tensor, r_t: torch.Tensor) -> torch.Tensor:
+    out = torch.maximum(r.abs().amax((1, 2)), r_t.abs().amax(1))
+    return torch.where(torch.isfinite(out), out, torch.full_like(out, torch.inf))
+
+
+def solve_extremal(
+    hamiltonian: Hamiltonian,
+    terminal_cost: Callable[[torch.Tensor], torch.Tensor],
+    q0: torch.Tensor,
+    times: torch.Tensor,
+    q_guess: torch.Tensor | None = None,
+    p_guess: torch.Tensor | None = None,
+    max_iter: int = 12,
+    tol: float = 1e-9,
+    max_halvings: int = 8,
+) -> Extremal:
+    """Solve ``q̇ = h_p, ṗ = −h_q, q(0) = q0, p(T) = ∇g(q(T))`` by Newton with a Riccati sweep.
+
+    :param hamiltonian: ``h(q [P, n], p [P, n]) -> [P]``, twice differentiable.
+    :param terminal_cost: ``g(q [B, n]) -> [B]``, twice differentiable.
+    :param q0: initial states ``[B, n]``.
+    :param times: time grid ``[M+1]`` (increasing; ``times[0]`` is the start).
+    :param q_guess: initial guess ``[B, M+1, n]`` (default: ``q0`` held constant); its first
+        node is replaced by ``q0``.
+    :param p_guess: initial guess ``[B, M+1, n]`` (default: zero costate).
+    :param max_iter: Newton iterations at most.
+    :param tol: convergence threshold on the max-abs residual of every trajectory.
+    :param max_halvings: step halvings of the per-trajectory backtracking (a step is
+        accepted when it lowers the trajectory's squared residual).
+    :return: an :class:`Extremal`. Trajectories that did not converge keep their last
+        iterate (``converged`` False); callers decide what to do with them.
+    """
+    q0 = torch.as_tensor(q0)
+    if q0.ndim != 2:
+        raise ValueError(f"q0 must have shape [B, n]; received {tuple(q0.shape)}.")
+    b, n = q0.shape
+    dtype = q0.dtype
+    times = torch.as_tensor(times, dtype=dtype)
+    if times.ndim != 1 or times.numel() < 2 or not bool((times[1:] > times[:-1]).all()):
+        raise ValueError(f"times must be an increasing 1-D grid; received {times.tolist()}.")
+    m = times.numel() - 1
+    shape = (b, m + 1, n)
+    q = q0[:, None].expand(shape).clone() if q_guess is None else q_guess.detach().clone()
+    p = torch.zeros(shape, dtype=dtype) if p_guess is None else p_guess.detach().clone()
+    if q.shape != shape or p.shape != shape:
+        raise ValueError(
+            f"guesses must have shape {shape}; received {tuple(q.shape)}, {tuple(p.shape)}."
+        )
+    q[:, 0] = q0
+    tau = times[1:] - times[:-1]
+    eye = torch.eye(2 * n, dtype=dtype)
+    jmat = torch.zeros(2 * n, 2 * n, dtype=dtype)
+    jmat[:n, n:] = torch.eye(n, dtype=dtype)
+    jmat[n:, :n] = -torch.eye(n, dtype=dtype)
+
+    def g_grad(x: torch.Tensor) -> torch.Tensor:
+        with torch.enable_grad():
+            xx = x.detach().requires_grad_(True)
+            (gr,) = torch.autograd.grad(terminal_cost(xx).sum(), xx)
+        return gr
+
+    gain = torch.zeros(b, m + 1, n, n, dtype=dtype)
+    residual = torch.full((b,), torch.inf, dtype=dtype)
+    iterations = 0
+    for it in range(max_iter + 1):
+        iterations = it
+        zm_q = 0.5 * (q[:, 1:] + q[:, :-1])
+        zm_p = 0.5 * (p[:, 1:] + p[:, :-1])
+        grad, hess = hamiltonian_hessian(hamiltonian, zm_q.reshape(-1, n), zm_p.reshape(-1, n))
+        grad = grad.reshape(b, m, 2 * n)
+        hess = hess.reshape(b, m, 2 * n, 2 * n)
+        flow = grad @ jmat.T  # 𝕁 ∇h
+        dz = torch.cat([q[:, 1:] - q[:, :-1], p[:, 1:] - p[:, :-1]], -1)
+        r = dz - tau[None, :, None] * flow
+        g_t, g_tt = _terminal(terminal_cost, q[:, -1])
+        r_t = p[:, -1] - g_t
+        residual = _max_abs(r, r_t)
+        # linearised step: (I − τ/2 𝕁H) δz_{j+1} = (I + τ/2 𝕁H) δz_j − r_j
+        jh = (jmat @ hess) * (0.5 * tau)[None, :, None, None]
+        lhs = eye - jh
+        phi = torch.linalg.solve(lhs, eye + jh)
+        c = torch.linalg.solve(lhs, -r[..., None])[..., 0]
+        # backward Riccati sweep δp_j = S_j δq_j + v_j
+        s_mat = torch.empty(b, m + 1, n, n, dtype=dtype)
+        v = torch.empty(b, m + 1, n, dtype=dtype)
+        s_mat[:, -1] = g_tt
+        v[:, -1] = -r_t
+        for j in range(m - 1, -1, -1):
+            f_qq, f_qp = phi[:, j, :n, :n], phi[:, j, :n, n:]
+            f_pq, f_pp = phi[:, j, n:, :n], phi[:, j, n:, n:]
+            s_next, v_next = s_mat[:, j + 1], v[:, j + 1]
+            mat = f_pp - s_next @ f_qp
+            rhs = torch.cat(
+                [
+                    s_next @ f_qq - f_pq,
+                    ((s_next @ c[:, j, :n, None])[..., 0] + v_next - c[:, j, n:])[..., None],
+                ],
+                -1,
+            )
+            sol = torch.linalg.solve(mat, rhs)
+            s_mat[:, j], v[:, j] = sol[..., :n], sol[..., n]
+        gain = s_mat
+        if bool((residual <= tol).all()) or it == max_iter:
+            break
+        # forward pass of the linear problem
+        dq = torch.zeros(b, n, dtype=dtype)
+        d_q, d_p = [dq], []
+        for j in range(m):
+            dp = (s_mat[:, j] @ dq[..., None])[..., 0] + v[:, j]
+            d_p.append(dp)
+            dq = (
+                (phi[:, j, :n, :n] @ dq[..., None])[..., 0]
+                + (phi[:, j, :n, n:] @ dp[..., None])[..., 0]
+                + c[:, j, :n]
+            )
+            d_q.append(dq)
+        d_p.append((s_mat[:, m] @ dq[..., None])[..., 0] + v[:, m])
+        step_q = torch.nan_to_num(torch.stack(d_q, 1), nan=0.0, posinf=0.0, neginf=0.0)
+        step_p = torch.nan_to_num(torch.stack(d_p, 1), nan=0.0, posinf=0.0, neginf=0.0)
+        # per-trajectory backtracking on the squared residual
+        merit = r.square().sum((1, 2)) + r_t.square().sum(1)
+        merit = torch.where(torch.isfinite(merit), merit, torch.full_like(merit, torch.inf))
+        alpha = torch.ones(b, dtype=dtype)
+        accepted = residual <= tol  # converged rows keep their iterate
+        new_q, new_p = q.clone(), p.clone()
+        for _ in range(max_halvings + 1):
+            trial_q = q + alpha[:, None, None] * step_q
+            trial_p = p + alpha[:, None, None] * step_p
+            tr, tr_t = _residuals(hamiltonian, g_grad, trial_q, trial_p, tau, n)
+            trial_merit = tr.square().sum((1, 2)) + tr_t.square().sum(1)
+            ok = ~accepted & torch.isfinite(trial_merit) & (trial_merit < merit)
+            new_q[ok], new_p[ok] = trial_q[ok], trial_p[ok]
+            accepted = accepted | ok
+            if bool(accepted.all()):
+                break
+            alpha = torch.where(accepted, alpha, 0.5 * alpha)
+        if not bool((accepted & (residual > tol)).any()):
+            break  # no trajectory can improve: stalled
+        q, p = new_q, new_p
+    return Extremal(q, p, gain, residual, residual <= tol, iterations)
