@@ -26,8 +26,8 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from pmp_agents._sb3_common import REQUIRED_PROBLEM_MEMBERS, TimestepProgressBar, problem_of_env
 from pmp_agents.envs import ENV_IDS, ControlProblem, resolve_problem
 from pmp_agents.flows import hamiltonian_flow, validate_solver
-from pmp_agents.sweep import solve_extremal
 from pmp_agents.policies import HamiltonianPolicy, default_architecture
+from pmp_agents.sweep import solve_extremal
 
 __all__ = ["NeuralPMP", "PRESETS", "REQUIRED_PROBLEM_MEMBERS"]
 
