@@ -1625,7 +1625,8 @@ class NeuralPMP(BaseAlgorithm):
                 self._predict_warned = True
         q_obs = torch.as_tensor(obs[:, :n], dtype=torch.float64)
         if sweep:
-            actions, new_state = self._predict_sweep(q_obs, k, st, start, deterministic)
+            fresh = start | (state is None)  # rows without a plan (k > 0: from observe_time)
+            actions, new_state = self._predict_sweep(q_obs, k, st, fresh, deterministic)
             return (actions[0] if single else actions), new_state
         q_hat = torch.as_tensor(st[:, 1 : 1 + n]).clone()
         p_hat = torch.as_tensor(st[:, 1 + n :]).clone()
@@ -1698,11 +1699,11 @@ class NeuralPMP(BaseAlgorithm):
         return torch.cat([inner.reshape(-1), g[-1:]]), s
 
     def plan_extremal(
-        self, q0: torch.Tensor, deterministic: bool = True
+        self, q0: torch.Tensor, deterministic: bool = True, k0: int = 0
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The extremal of the acting Hamiltonian from ``q0`` and its feedback gains.
+        """The extremal of the acting Hamiltonian from ``q0`` at ``t_{k0}`` and its gains.
 
-        Solves ``q̇ = ∂h/∂p, ṗ = −∂h/∂q, q(0) = q0, p(T) = ∇g(q(T))`` for the learned ``h``
+        Solves ``q̇ = ∂h/∂p, ṗ = −∂h/∂q, q(t_{k0}) = q0, p(T) = ∇g(q(T))`` for the learned ``h``
         by Newton with a Riccati sweep (:func:`pmp_agents.sweep.solve_extremal`, implicit
         midpoint on ``act_sweep_substeps`` nodes per control interval) from two starts,
         the zero costate and the flow of ``P_φ(q0)``, and keeps per state the converged
@@ -1710,15 +1711,18 @@ class NeuralPMP(BaseAlgorithm):
         States where no start converges fall back to the flow of ``P_φ(q0)`` with zero gain
         (i.e. plain costate feedback).
 
-        :param q0: ``[B, n]`` initial states.
-        :return: ``(q̂ [B, N, n], p̂ [B, N, n], S [B, N, n, n], Ĵ [B])`` at the control times
-            ``t_0 … t_{N−1}``; ``S_k = ∂p/∂q`` is the neighbouring-extremal gain.
+        :param q0: ``[B, n]`` states at ``t_{k0}``.
+        :param k0: control index of the start (0: the episode's start).
+        :return: ``(q̂ [B, N−k0, n], p̂ [B, N−k0, n], S [B, N−k0, n, n], Ĵ [B])`` at the
+            control times ``t_{k0} … t_{N−1}``; ``S_k = ∂p/∂q`` is the neighbouring-extremal
+            gain; ``Ĵ`` the predicted cost-to-go (inf where no start converged).
         """
         pb = self._problem
         h = self.policy.acting_hamiltonian
         q0 = torch.as_tensor(q0, dtype=torch.float64)
         b, n = q0.shape
         times, s = self._sweep_times()
+        times = times[k0 * s :]
         tau = times[1:] - times[:-1]
         cost = self._cost_along_flow(h)
         with torch.no_grad():
@@ -1754,7 +1758,7 @@ class NeuralPMP(BaseAlgorithm):
             q_hat = torch.where(failed[:, None, None], flow_q, q_hat)
             p_hat = torch.where(failed[:, None, None], flow_p, p_hat)
             gain = torch.where(failed[:, None, None, None], torch.zeros_like(gain), gain)
-        nodes = torch.arange(self._problem.num_steps) * s
+        nodes = torch.arange(self._problem.num_steps - k0) * s
         return q_hat[:, nodes], p_hat[:, nodes], gain[:, nodes], j
 
     def _predict_sweep(self, q_obs, k, st, start, deterministic):
@@ -1765,10 +1769,13 @@ class NeuralPMP(BaseAlgorithm):
         n, n_steps = pb.state_dim, pb.num_steps
         b = q_obs.shape[0]
         plan = torch.as_tensor(st[:, 1:]).reshape(b, n_steps, 2 * n + n * n).clone()
-        if start.any():
-            rows = torch.as_tensor(start)
-            q_hat, p_hat, gain, _ = self.plan_extremal(q_obs[rows], deterministic)
-            plan[rows] = torch.cat([q_hat, p_hat, gain.reshape(*gain.shape[:2], n * n)], -1)
+        for k0 in np.unique(k[start]).tolist():
+            rows = torch.as_tensor(start & (k == k0))
+            q_hat, p_hat, gain, _ = self.plan_extremal(q_obs[rows], deterministic, int(k0))
+            part = torch.cat([q_hat, p_hat, gain.reshape(*gain.shape[:2], n * n)], -1)
+            sub = plan[rows]
+            sub[:, k0:] = part
+            plan[rows] = sub
         kk = torch.as_tensor(k)
         now = plan[torch.arange(b), kk]
         q_k, p_k, s_k = now[:, :n], now[:, n : 2 * n], now[:, 2 * n :].reshape(b, n, n)

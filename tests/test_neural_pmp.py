@@ -67,18 +67,14 @@ def test_phases_and_random_hamiltonian():
 
 
 def test_cartpole_local_fit_options_learn_the_local_drift():
-    """Linear skip + local dynamics loss + closed-loop replay (options): the structured
-    net's drift a(q) and input matrix B(q) at test states get closer to the true f."""
+    """Linear skip + local dynamics loss (ours defaults): the structured net's drift a(q)
+    and input matrix B(q) at test states get closer to the true f than without them."""
     torch.set_num_threads(1)
     kw = dict(TINY, forward_iterations=40, warmup_iterations=20, keep_best=False)
     errs = []
     for extra in (
+        dict(local_dynamics_fit=0.0, policy_kwargs={"hamiltonian_linear_skip": False}),
         {},
-        dict(
-            local_dynamics_fit=100.0,
-            closed_loop_replay=5,
-            policy_kwargs={"hamiltonian_linear_skip": True},
-        ),
     ):
         model = NeuralPMP("CartPole-cont", **kw, **extra).learn(phase="forward")
         pb = model.problem
@@ -91,10 +87,23 @@ def test_cartpole_local_fit_options_learn_the_local_drift():
         errs.append((float(err_a), float(err_b)))
     assert model.policy.hamiltonian.skip is not None
     assert model._local_memory is not None and model._local_memory.shape[1] == 4 + 1 + 4 + 1
-    # tiny budget (40 iterations): drift error 0.50 -> 0.20, B error 7.8 -> 4.8; the full
+    # tiny budget (40 iterations): drift error 0.50 -> 0.07, B error 7.8 -> 1.1; the full
     # budget reaches 0.8 % / 0.25 % (findings notes)
     assert errs[1][0] < 0.6 * errs[0][0], errs
     assert errs[1][1] < 0.8 * errs[0][1], errs
+
+
+def test_closed_loop_replay_stores_tuples_of_the_controlled_system():
+    """closed_loop_replay (option): extra (f, l) tuples at states the model's own closed
+    loop visits, counted as timesteps."""
+    torch.set_num_threads(1)
+    kw = dict(TINY, forward_iterations=6, warmup_iterations=2, keep_best=False)
+    counts = []
+    for every in (0, 2):
+        model = NeuralPMP("CartPole-cont", closed_loop_replay=every, **kw)
+        model.learn(phase="forward")
+        counts.append(model.num_timesteps)
+    assert counts[1] > counts[0], counts
 
 
 def test_backward_needs_forward():
@@ -245,3 +254,19 @@ def test_pendulum_true_dynamics_target():
     q0 = pb.sample_initial_states(300, "test", np.random.default_rng(0))
     cost = float(rollout_model(model, pb, q0).total_cost.mean())
     assert cost < 1.1 * 1.606, cost
+
+
+@pytest.mark.slow
+def test_cartpole_true_dynamics_target():
+    """Default NeuralPMP ('ours', paper settings) on the unstable CartPole-cont within 10 %
+    of the oracle on the same test states (SPEC §6 J* = 2.63e-4 on 2000 states)."""
+    from pmp_agents.baselines.oracle import solve_oracle
+
+    torch.manual_seed(0)
+    model = NeuralPMP("CartPole-cont", seed=0)
+    model.learn()
+    pb = model.problem
+    q0 = pb.sample_initial_states(300, "test", np.random.default_rng(0))
+    cost = float(rollout_model(model, pb, q0).total_cost.mean())
+    best = float(solve_oracle(pb, q0).total_cost.mean())
+    assert cost < 1.1 * best, (cost, best)

@@ -69,14 +69,18 @@ def test_bad_envs_are_rejected_with_clear_errors():
         NeuralPMP("Pendulum-cont", solver="leapfrog")
 
 
-def test_predict_shapes_single_and_vectorised(model):
+@pytest.mark.parametrize("mode", ["sweep_feedback_midpoint", "costate_feedback_midpoint"])
+def test_predict_shapes_single_and_vectorised(model, mode):
     n, m = 2, 1
+    model.control_mode = mode
+    # sweep modes carry the plan (q̂_k, p̂_k, S_k) of all N = 20 intervals; others (q̂, p̂)
+    width = 1 + 20 * (2 * n + n * n) if mode.startswith("sweep") else 1 + 2 * n
     action, state = model.predict(np.zeros(n, dtype=np.float32))
-    assert action.shape == (m,) and state.shape == (1, 1 + 2 * n)
+    assert action.shape == (m,) and state.shape == (1, width)
     obs = np.zeros((3, n), dtype=np.float32)
     actions, state = model.predict(obs)
     assert actions.shape == (3, m) and actions.dtype == np.float32
-    assert state.shape == (3, 1 + 2 * n) and np.all(state[:, 0] == 1)
+    assert state.shape == (3, width) and np.all(state[:, 0] == 1)
     actions2, state2 = model.predict(obs, state=state, episode_start=np.zeros(3, bool))
     assert np.all(state2[:, 0] == 2)
     # episode_start resets a row to k = 0
@@ -90,6 +94,7 @@ def test_predict_shapes_single_and_vectorised(model):
     end[:, 0] = 20
     with pytest.raises(ValueError, match="the episode of N=20 steps has ended"):
         model.predict(obs, state=end, episode_start=np.zeros(3, bool))
+    model.control_mode = NeuralPMP.PRESETS["ours"]["control_mode"]
 
 
 def test_predict_reads_time_from_observe_time_observations(model):
@@ -99,8 +104,15 @@ def test_predict_reads_time_from_observe_time_observations(model):
     m2._completed = list(model._completed)
     m2.policy.use_decoder_hamiltonian = model.policy.use_decoder_hamiltonian
     obs = np.array([[0.01, 0.0, 0.25]], dtype=np.float32)  # t/T = 0.25 -> k = 5
+    m2.control_mode = "costate_feedback_midpoint"
     _, state = m2.predict(obs, state=np.zeros((1, 5)), episode_start=np.zeros(1, bool))
     assert state[0, 0] == 6
+    # the sweep mode plans from the observed state at t_5 for the remaining 15 intervals
+    m2.control_mode = "sweep_feedback_midpoint"
+    a, state = m2.predict(obs)
+    assert state[0, 0] == 6 and np.isfinite(a).all()
+    plan = state[0, 1:].reshape(20, 2 + 2 + 4)
+    assert np.all(plan[:5] == 0) and np.allclose(plan[5, :2], obs[0, :2], atol=1e-6)
 
 
 def test_warns_once_when_state_is_never_passed_back(model):

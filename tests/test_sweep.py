@@ -1,0 +1,141 @@
+"""Newton + Riccati-sweep solve of the PMP boundary-value problem (pmp_agents.sweep)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.integrate import solve_ivp
+
+from pmp_agents.baselines.oracle import solve_oracle
+from pmp_agents.envs import get_problem, rollout
+from pmp_agents.sweep import hamiltonian_hessian, solve_extremal
+
+# an unstable linear system (eigenvalues ±2) with l = qᵀQq + uᵀRu, g = qᵀGq
+A = torch.tensor([[0.0, 1.0], [4.0, 0.0]], dtype=torch.float64)
+B = torch.tensor([[0.0], [1.0]], dtype=torch.float64)
+Q = torch.diag(torch.tensor([1.0, 0.1], dtype=torch.float64))
+R = torch.tensor([[0.5]], dtype=torch.float64)
+G = torch.diag(torch.tensor([2.0, 0.5], dtype=torch.float64))
+T = 1.5
+
+
+def _lqr_h(q, p):
+    """Reduced Hamiltonian min_u p·(Aq + Bu) + qᵀQq + uᵀRu = p·Aq − ¼ pᵀBR⁻¹Bᵀp + qᵀQq."""
+    w = B @ torch.linalg.inv(R) @ B.T
+    return (p * (q @ A.T)).sum(1) - 0.25 * ((p @ w) * p).sum(1) + ((q @ Q) * q).sum(1)
+
+
+def _lqr_g(q):
+    return ((q @ G) * q).sum(1)
+
+
+def _riccati(times):
+    """P(t) of −Ṗ = AᵀP + PA − PBR⁻¹BᵀP + Q, P(T) = G (the costate is p = 2 P q)."""
+    a, b, q, r, g = (x.numpy() for x in (A, B, Q, R, G))
+    w = b @ np.linalg.inv(r) @ b.T
+
+    def rhs(_, y):
+        p = y.reshape(2, 2)
+        return (-(a.T @ p + p @ a - p @ w @ p + q)).ravel()
+
+    t = times.numpy()
+    sol = solve_ivp(rhs, (T, 0.0), g.ravel(), t_eval=t[::-1], rtol=1e-12, atol=1e-12)
+    return torch.as_tensor(sol.y.T[::-1].reshape(-1, 2, 2).copy())
+
+
+def test_hessian_matches_the_quadratic_form():
+    q = torch.randn(5, 2, dtype=torch.float64)
+    p = torch.randn(5, 2, dtype=torch.float64)
+    grad, hess = hamiltonian_hessian(_lqr_h, q, p)
+    w = B @ torch.linalg.inv(R) @ B.T
+    expected = torch.zeros(4, 4, dtype=torch.float64)
+    expected[:2, :2] = 2 * Q
+    expected[:2, 2:] = A.T
+    expected[2:, :2] = A
+    expected[2:, 2:] = -0.5 * w
+    assert torch.allclose(hess, expected.expand(5, 4, 4), atol=1e-12)
+    assert torch.allclose(grad[:, 2:], q @ A.T - 0.5 * p @ w, atol=1e-12)
+
+
+def test_lqr_costates_and_gains_match_the_riccati_solution():
+    """Linear problem: one Newton step is exact; the gains are 2 P(t) up to the midpoint
+    rule's O(τ²) error, and p = S q along the solution."""
+    times = torch.linspace(0.0, T, 301, dtype=torch.float64)
+    q0 = torch.tensor([[0.3, -0.2], [-1.0, 0.5], [0.0, 1.0]], dtype=torch.float64)
+    ex = solve_extremal(_lqr_h, _lqr_g, q0, times, max_iter=3, tol=1e-10)
+    assert bool(ex.converged.all()) and ex.iterations == 1, (ex.residual, ex.iterations)
+    s_ref = 2.0 * _riccati(times)
+    err = (ex.gain - s_ref).abs().amax() / s_ref.abs().amax()
+    assert float(err) < 1e-4, float(err)
+    p_from_gain = (ex.gain @ ex.q[..., None])[..., 0]
+    assert torch.allclose(ex.p, p_from_gain, atol=1e-9)
+    p_ref = (s_ref @ ex.q[..., None])[..., 0]
+    assert float((ex.p - p_ref).abs().max()) < 1e-4 * float(p_ref.abs().max())
+
+
+def test_nonlinear_solution_satisfies_the_discrete_equations():
+    """Exact CartPole-cont h from a zero guess: the converged trajectory solves the
+    implicit-midpoint equations and p_T = ∇g(q_T) to the tolerance."""
+    pb = get_problem("CartPole-cont")
+    q0 = pb.sample_initial_states(16, "test", np.random.default_rng(0))
+    times = torch.linspace(0.0, 1.0, 61, dtype=torch.float64)
+    ex = solve_extremal(pb.reduced_hamiltonian, pb.terminal_cost, q0, times, tol=1e-10)
+    assert bool(ex.converged.all())
+    assert torch.allclose(ex.q[:, 0], q0)
+    n = 4
+    qm = 0.5 * (ex.q[:, 1:] + ex.q[:, :-1]).reshape(-1, n)
+    pm = 0.5 * (ex.p[:, 1:] + ex.p[:, :-1]).reshape(-1, n)
+    grad, _ = hamiltonian_hessian(pb.reduced_hamiltonian, qm, pm)
+    grad = grad.reshape(16, 60, 2 * n)
+    tau = 1.0 / 60
+    assert torch.allclose(ex.q[:, 1:] - ex.q[:, :-1], tau * grad[..., n:], atol=1e-9)
+    assert torch.allclose(ex.p[:, 1:] - ex.p[:, :-1], -tau * grad[..., :n], atol=1e-9)
+    assert torch.allclose(ex.p[:, -1], pb.terminal_cost_grad(ex.q[:, -1]), atol=1e-9)
+
+
+def test_neighbouring_extremal_feedback_with_the_exact_h_is_optimal_on_cartpole():
+    """The unstable pole: shooting cannot hold it, the sweep's feedback p = p̂ + S(q − q̂)
+    with the exact h reaches the trajectory-optimisation oracle (measured 300 states:
+    2.556e-4 vs the oracle's J on the same states)."""
+    torch.set_num_threads(1)
+    pb = get_problem("CartPole-cont")
+    q0 = pb.sample_initial_states(48, "test", np.random.default_rng(3))
+    s = 3
+    times = torch.linspace(0.0, 1.0, 20 * s + 1, dtype=torch.float64)
+    ex = solve_extremal(pb.reduced_hamiltonian, pb.terminal_cost, q0, times)
+
+    def policy(q, k, t):
+        j = k * s
+        p = ex.p[:, j] + (ex.gain[:, j] @ (q - ex.q[:, j])[..., None])[..., 0]
+        return pb.optimal_control(q, p)
+
+    with torch.no_grad():
+        cost = float(rollout(pb, q0, policy=policy).total_cost.mean())
+    best = float(solve_oracle(pb, q0).total_cost.mean())
+    assert cost < 1.03 * best, (cost, best)
+    zero = float(rollout(pb, q0, controls=torch.zeros(48, 20, 1, dtype=q0.dtype)).total_cost.mean())
+    assert cost < 1e-3 * zero
+
+
+def test_backtracking_never_raises_the_residual_and_reports_non_convergence():
+    pb = get_problem("Pendulum-cont")
+    q0 = pb.sample_initial_states(8, "test", np.random.default_rng(0))
+    times = torch.linspace(0.0, 1.0, 41, dtype=torch.float64)
+    p_bad = torch.full((8, 41, 2), 50.0, dtype=torch.float64)
+    one = solve_extremal(pb.reduced_hamiltonian, pb.terminal_cost, q0, times, None, p_bad, 1)
+    two = solve_extremal(pb.reduced_hamiltonian, pb.terminal_cost, q0, times, None, p_bad, 2)
+    assert bool((two.residual <= one.residual).all())
+    assert not bool(one.converged.all()) and bool(torch.isfinite(one.q).all())
+
+
+def test_bad_inputs_are_rejected():
+    q0 = torch.zeros(2, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="increasing"):
+        solve_extremal(_lqr_h, _lqr_g, q0, torch.tensor([0.0, 0.0]))
+    with pytest.raises(ValueError, match="q0 must have shape"):
+        solve_extremal(_lqr_h, _lqr_g, torch.zeros(2), torch.linspace(0, 1, 3))
+    with pytest.raises(ValueError, match="guesses must have shape"):
+        solve_extremal(
+            _lqr_h, _lqr_g, q0, torch.linspace(0, 1, 3), torch.zeros(2, 5, 2), torch.zeros(2, 5, 2)
+        )
