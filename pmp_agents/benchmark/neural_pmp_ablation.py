@@ -45,8 +45,10 @@ CHEAP_MODES = (
     "costate_feedback_midpoint",
     "adjoint_feedback_midpoint",
     "time_adjoint_feedback_midpoint",
+    "sweep_feedback",
+    "sweep_feedback_midpoint",
 )
-SHOOTING_MODES = ("shooting_costate_feedback", "shooting_costate_feedback_midpoint")
+SHOOTING_MODES = ("shooting_costate_feedback_midpoint",)
 
 #: rows: name -> NeuralPMP kwargs
 ROWS = {
@@ -56,8 +58,15 @@ ROWS = {
         "hamiltonian_structure": "mlp",
     },
     "ours, no cost search in training": {"preset": "ours", "cost_search": False},
+    "ours, no linear skip / local dynamics fit": {
+        "preset": "ours",
+        "local_dynamics_fit": 0.0,
+        "policy_kwargs": {"hamiltonian_linear_skip": False},
+    },
     "ours": {"preset": "ours"},
 }
+#: rows run on every env (the others on Pendulum-cont only, for time)
+ALL_ENV_ROWS = ("paper", "ours, no linear skip / local dynamics fit", "ours")
 
 
 def evaluate(model: NeuralPMP, q0: torch.Tensor, modes) -> dict[str, float]:
@@ -119,7 +128,8 @@ def markdown(results: dict) -> str:
             cells.append(f"{r['learned_flow_phase1']:.4g} / {r['learned_flow_both']:.4g}")
             cells.append(f"{r['forward_s']:.0f} / {r['backward_s']:.0f}")
             lines.append("| " + " | ".join(cells) + " |")
-        lines.append(f"| paper Table 1 (learned flow) | | | | | | | | {t1[0]} / {t1[1]} | |\n")
+        gap = " |" * (len(modes) + 1)
+        lines.append(f"| paper Table 1 (learned flow) |{gap} {t1[0]} / {t1[1]} | |\n")
     return "\n".join(lines)
 
 
@@ -153,7 +163,7 @@ def main(argv: list[str] | None = None) -> dict:
         for name, kwargs in ROWS.items():
             if args.rows and name not in args.rows:
                 continue
-            if env_id != "Pendulum-cont" and name not in ("paper", "ours"):
+            if env_id != "Pendulum-cont" and name not in ALL_ENV_ROWS:
                 continue  # intermediate steps on Pendulum only (time)
             probe = NeuralPMP(env_id, **kwargs)
             q0 = probe.problem.sample_initial_states(args.n_test, "test", np.random.default_rng(0))
