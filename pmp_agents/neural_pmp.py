@@ -144,36 +144,63 @@ class NeuralPMP(BaseAlgorithm):
     1. ``h_θ`` has the structure of control-affine problems when the problem declares
        ``control_weights`` (:class:`~pmp_agents.nets.ControlAffineHamiltonianNet`:
        ``h = p·a(q) + l₀(q) + min_{u ∈ box}(B(q)ᵀp·u + R u²)``, ``a``, ``B``, ``l₀`` one
-       MLP of ``q``); otherwise the paper's MLP. Measured: the paper's tiny MLP fitted on
-       the replay stays at 10–100 % error of ``∂h`` and its flows drift by ~0.5 rad in T;
+       MLP of ``q`` plus a zero-initialised linear path of the locally scaled ``q``);
+       otherwise the paper's MLP. Measured: the paper's tiny MLP fitted on the replay stays
+       at 10–100 % error of ``∂h`` and its flows drift by ~0.5 rad in T;
     2. it is fitted on a *bounded* replay distribution (nodes beyond ``replay_bound`` q
        scales or ``costate_bound`` p scales are dropped) with normalised inputs and outputs
        (scales from constant-control rollouts of the train states, ``∇g`` and the control
        sensitivity), MSE on the value *and gradient matching* (envelope theorem:
        ``∂h/∂p = f(q, û)``, ``∂h/∂q = ∂H/∂q(q, p, û)``), plus, for the structured net, the
-       tuple itself (``a + Bû = f``, ``l₀ + Rû² = l``);
+       tuple itself (``a + Bû = f``, ``l₀ + Rû² = l``) at the replay's ``û`` and
+       (``local_dynamics_fit``) at uniform random controls around the train states, where
+       the replay's ``û`` alone leaves ``B`` 50 % wrong on CartPole;
     3. the costate is chosen by cost: multi-start shooting (a cross-entropy search over
        ``p0``) keeps the extremal with the lowest cost *predicted along the model's own
        flow*, ``Ĵ = ∫ l(q̂, u(q̂, p̂)) dt + g(q̂_T)`` (black-box ``l``, ``g`` at the model's
        states), for a table over the train states that ``P_φ`` is distilled from; the data
-       flows follow the table's extremals (plus noise). At act time (``shooting_*`` modes)
-       the same search, warm-started at ``P_φ(q0)``, picks ``p0`` for the observed ``q0``;
-    4. acting re-anchors the flow on the observed state every interval (costate feedback)
-       and applies ``u*`` at the interval's midpoint;
-    5. the best checkpoint on a fixed batch of *train-split* states (true-dynamics J) is
-       kept; phase 2 keeps ``h_λ = h_θ`` and trains the encoder/decoder only (a trained
-       ``h_λ`` is tied to the true ``h`` only at the two ends and drifted: J 1.64 -> 3.56).
+       flows follow the table's extremals (plus noise);
+    4. acting **solves the boundary-value problem instead of shooting it**: at the episode
+       start, Newton with a Riccati sweep (:mod:`pmp_agents.sweep`) finds the extremal of
+       the learned ``h`` from ``q0`` with ``p(T) = ∇g(q(T))`` (starts: zero costate and the
+       flow of ``P_φ(q0)``; the lower predicted cost wins), and every interval applies the
+       **neighbouring-extremal costate** ``p = p̂_k + S_k (q − q̂_k)`` at the observed
+       state, ``S_k = ∂p/∂q`` from the sweep, with ``u*`` at the interval's midpoint. Why:
+       the paper's open-loop flow, and any shooting, integrate the unstable mode forward
+       (on CartPole a costate error grows like e^{3.9 t}; even the *exact* ``h`` with the
+       best act-time search reached only J 0.067 vs J* 2.6e-4), while the sweep never does;
+    5. the best checkpoint on a fixed batch of *train-split* states (true-dynamics J in the
+       default mode) is kept; phase 2 keeps ``h_λ = h_θ`` and trains the encoder/decoder
+       only (a trained ``h_λ`` is tied to the true ``h`` only at the two ends and drifted:
+       J 1.64 -> 3.56).
 
-    Measured on Pendulum-cont (2000 test states, rng seed 0, seed 0, true dynamics, oracle
-    J* = 1.606, zero control 5.09; ``pmp_agents/benchmark/neural_pmp_ablation.py``):
-    ``paper`` J = 14.72 in every open-loop/costate mode (it picks the swing-over extremal),
-    learned-flow eval(q̂_T) 2.38 (paper's Table 1: 0.1701); ``ours`` J: open_loop 1.678,
-    open_loop_midpoint 1.661, costate_feedback_midpoint 1.662, adjoint_feedback_midpoint
-    3.19, time_adjoint_feedback_midpoint 21.7, shooting_costate_feedback 1.833,
-    **shooting_costate_feedback_midpoint 1.656 (+3.1 %)**, learned-flow 0.0117. CartPole and
-    MountainCar: see the findings notes (CartPole-cont does not reach the target yet).
+    Measured (2000 test states, rng seed 0, seed 0, true dynamics, both phases,
+    ``python -m pmp_agents.benchmark.neural_pmp_ablation``, ``docs/neural_pmp_ablation.md``;
+    oracle on the same states: Pendulum 1.6057, CartPole 2.634e-4, MountainCar 1.7015):
 
-    **Control modes** (:data:`CONTROL_MODES`): ``open_loop`` (the paper: one flow from
+    ===================  ===================  ======================  ================
+    J (true dynamics)    Pendulum-cont        CartPole-cont           MountainCar-cont
+    ===================  ===================  ======================  ================
+    zero control         5.09                 13.2                    1.70
+    ``paper``            14.72                298.7                   1.7015
+    ours, default mode   **1.6073 (+0.1 %)**  **2.635e-4 (+0.05 %)**  1.7015
+    ours, no skip/local  1.6066               0.0107                  1.7015
+    ours, shooting mode  1.654                19.2                    1.7015
+    ===================  ===================  ======================  ================
+
+    (``ours, no skip/local``: ``local_dynamics_fit=0`` and no linear path, the previous
+    default; ``shooting mode``: ``shooting_costate_feedback_midpoint``, the previous default
+    mode.) With the exact ``h`` the same acting reaches 2.556e-4 on 300 CartPole states
+    (oracle-level), so what remains is model error. The paper preset picks the swing-over
+    extremal on Pendulum (14.72 in every mode); its learned-flow eval(q̂_T) 2.38 / 2.03 on
+    Pendulum, 0.0186 / 0.0185 on CartPole, 0.578 / 0.487 on MountainCar (paper's Table 1:
+    0.1701 / 0.1986, 0.0212 / 0.0202, 0.5793 / 0.4945). Ours' learned-flow numbers
+    (0.053, 16.6, 0.85) are those of the open-loop flow of ``(q0, P_φ(q0))``, which ours
+    does not act on (on CartPole that flow leaves the upright region).
+
+    **Control modes** (:data:`CONTROL_MODES`): ``sweep_feedback`` (default ``ours``: the
+    planned extremal + neighbouring-extremal feedback above; its recurrent ``state`` rows
+    carry ``(k, q̂_k, p̂_k, S_k for every k)``), ``open_loop`` (the paper: one flow from
     ``(q0, P_φ(q0))``), ``costate_feedback`` (carry ``p̂``, re-anchor ``q̂`` on the
     observed ``q`` every interval), ``adjoint_feedback`` (``p = P_φ(q_t)``),
     ``time_adjoint_feedback`` (``p = P(q_t, t)``, a time-conditioned adjoint net distilled
@@ -181,13 +208,12 @@ class NeuralPMP(BaseAlgorithm):
     acting-time search, then as above), each with ``u*`` at the left end of the interval
     (the paper) or at its ``_midpoint``; ``resolving_costate_feedback_midpoint`` (MPC-like:
     ``p̂ ← P_φ(q0)``, then *every* interval ``act_refine_steps`` Adam steps on the
-    predicted cost-to-go from the observed state, warm-started at the carried ``p̂``;
-    ~30x slower; measured on CartPole-cont, 100 test states: with the exact ``h`` J 1.8e-3
-    (re-running the CEM search every interval instead: 0.067), with the learned ``h`` of
-    ``local_dynamics_fit=1000`` + linear skip 0.90; see the findings notes).
-    Default ``shooting_costate_feedback_midpoint`` for
-    ``ours`` (the lowest measured J above; ``costate_feedback_midpoint`` is within 0.4 %
-    and needs no search: use it for fast evaluation), ``open_loop`` for ``paper``.
+    predicted cost-to-go from the observed state; ~30x slower than the sweep and far less
+    precise: CartPole, exact ``h``, 1.8e-3). Default ``sweep_feedback_midpoint`` for
+    ``ours``, ``open_loop`` for ``paper``. The sweep plans once per episode (2000
+    CartPole states in 10–20 s, Pendulum ~5 s on one thread); with ``deterministic=False``
+    after phase 2 the VAE's sample only changes the Newton start, so acting is nearly
+    deterministic in the sweep modes.
 
     **Timesteps.** One query of the black box ``(f, l)`` at one point is one timestep:
     phase 1 counts every stored tuple ``(q, p, û, f(q,û), l(q,û))``; phase 2 counts the
@@ -255,11 +281,11 @@ class NeuralPMP(BaseAlgorithm):
         box half-widths) and store tuples at the visited states with the model's costates
         and multi-scale costate probes: data where the controlled system lives.
     :param closed_loop_noise: control noise of those rollouts (fraction of the box).
-    :param local_dynamics_fit: weight of a local tuple loss of the structured net
-        (``a + B u = f``, ``l₀ + R u² = l``) on states around the train states (5x their
-        spread) and the closed-loop states, at *uniform random* controls of the box and at
-        ``u = 0``, normalised by the spread of the local drift ``f(q, 0)`` and of ``l`` (not
-        the replay's, which falling flows dominate); 0: off.
+    :param local_dynamics_fit: weight (ours 1000, paper 0) of a local tuple loss of the
+        structured net (``a + B u = f``, ``l₀ + R u² = l``) on states around the train
+        states (5x their spread) and the closed-loop states, at *uniform random* controls
+        of the box and at ``u = 0``, normalised by the spread of the local drift
+        ``f(q, 0)`` and of ``l`` (not the replay's, which falling flows dominate); 0: off.
     :param scale_controls: constant controls (fractions of the box) of the rollouts that set
         the ``q`` normalisation.
     :param probe_start_region: also store tuples at states around the train states (5x
@@ -270,6 +296,9 @@ class NeuralPMP(BaseAlgorithm):
     :param act_refine_steps: Adam steps on the predicted cost-to-go per control interval
         of ``resolving_costate_feedback_midpoint``.
     :param act_refine_lr: their learning rate (in ``p`` scales).
+    :param act_sweep_substeps: implicit-midpoint nodes per control interval of the
+        ``sweep_*`` modes' boundary-value solve (None: the env's RK4 ``substeps``).
+    :param act_sweep_iterations: Newton iterations at most of that solve.
     :param hamiltonian_structure: ``"mlp"`` (paper), ``"control_affine"`` (see
         :class:`~pmp_agents.nets.ControlAffineHamiltonianNet`) or ``"auto"`` (ours:
         control-affine when the problem declares ``control_weights``).
