@@ -199,8 +199,9 @@ def solve_extremal(
         # linearised step: (I − τ/2 𝕁H) δz_{j+1} = (I + τ/2 𝕁H) δz_j − r_j
         jh = (jmat @ hess) * (0.5 * tau)[None, :, None, None]
         lhs = eye - jh
-        phi = torch.linalg.solve(lhs, eye + jh)
-        c = torch.linalg.solve(lhs, -r[..., None])[..., 0]
+        sol, info = torch.linalg.solve_ex(lhs, torch.cat([eye + jh, -r[..., None]], -1))
+        singular = (info != 0).any(1)  # [B]: a step's linearisation is singular
+        phi, c = sol[..., : 2 * n], sol[..., 2 * n]
         # backward Riccati sweep δp_j = S_j δq_j + v_j
         s_mat = torch.empty(b, m + 1, n, n, dtype=dtype)
         v = torch.empty(b, m + 1, n, dtype=dtype)
@@ -218,8 +219,13 @@ def solve_extremal(
                 ],
                 -1,
             )
-            sol = torch.linalg.solve(mat, rhs)
+            sol, info = torch.linalg.solve_ex(mat, rhs)
+            singular = singular | (info != 0)  # a conjugate point of the linearisation
             s_mat[:, j], v[:, j] = sol[..., :n], sol[..., n]
+        # rows whose sweep broke down take no step and are reported as not converged
+        s_mat = torch.where(singular[:, None, None, None], torch.zeros_like(s_mat), s_mat)
+        v = torch.where(singular[:, None, None], torch.zeros_like(v), v)
+        residual = torch.where(singular, torch.full_like(residual, torch.inf), residual)
         gain = s_mat
         if bool((residual <= tol).all()) or it == max_iter:
             break
