@@ -224,10 +224,10 @@ class NeuralPMP(BaseAlgorithm):
     ``backward_iterations``).
 
     **Speed.** The nets are tiny, so the cost is per-op overhead: call
-    ``torch.set_num_threads(1)``. Measured on Pendulum-cont (shared 2-core machine, load ~4,
-    ``pmp_agents/benchmark/neural_pmp_speed.py``): ours phase 1 28.5 s + phase 2 6.7 s,
-    paper 14.1 s + 7.4 s with one thread; with two intra-op threads the same run took more
-    than 9 minutes (thread contention on tiny tensors).
+    ``torch.set_num_threads(1)``. Measured on Pendulum-cont (2-core machine, load ~1.1,
+    ``python -m pmp_agents.benchmark.neural_pmp_speed``): ours phase 1 29.3 s + phase 2
+    7.5 s, paper 16.6 s + 8.4 s with one thread (two threads: 34.4 s for ours at that load;
+    with other jobs on the machine a two-thread run once took more than 9 minutes).
 
     **Departures from the paper's text** (SPEC §3): its second term is written
     ``‖P_φ(q_T) − p_T‖²``; we use the PMP condition ``‖p_T − ∇g(q_T)‖²`` (as its code
