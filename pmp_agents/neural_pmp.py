@@ -672,6 +672,7 @@ class NeuralPMP(BaseAlgorithm):
             arch["control_weights"] = [float(r) for r in pb.control_weights]
             arch["hamiltonian_linear_skip"] = bool(getattr(self, "hamiltonian_linear_skip", False))
         arch.update(self.policy_kwargs)
+        self.hamiltonian_linear_skip = bool(arch.get("hamiltonian_linear_skip", False))
         self.policy = self.policy_class(
             self.observation_space, self.action_space, self.lr_schedule, state_dim=n, **arch
         )
@@ -1588,13 +1589,14 @@ class NeuralPMP(BaseAlgorithm):
 
         :param observation: ``[n_envs, n]`` or ``[n]`` (``[.., n + 1]`` with ``t/T``
             appended when the env observes time; ``t`` is then read from it).
-        :param state: ``[n_envs, 1 + 2n]`` rows ``(k, q̂, p̂)`` returned by the previous
-            call; None starts an episode (k = 0).
+        :param state: the rows returned by the previous call; None starts an episode
+            (k = 0). ``[n_envs, 1 + 2n]`` rows ``(k, q̂, p̂)``, or in the ``sweep_*`` modes
+            ``[n_envs, 1 + N (2n + n²)]`` rows ``(k, then q̂_j, p̂_j, S_j for j < N)``.
         :param episode_start: ``[n_envs]`` bool; True resets that row to k = 0.
         :param deterministic: False after phase 2 samples the VAE latent for the initial
             costate (see :meth:`HamiltonianPolicy.initial_costate`); before phase 2 it
             changes nothing.
-        :return: ``(actions [n_envs, m] float32, state [n_envs, 1 + 2n])`` (``[m]``
+        :return: ``(actions [n_envs, m] float32, state)`` with ``state`` as above (``[m]``
             actions for a single ``[n]`` observation).
         """
         pb = self._problem
@@ -1737,8 +1739,8 @@ class NeuralPMP(BaseAlgorithm):
         midpoint on ``act_sweep_substeps`` nodes per control interval) from two starts,
         the zero costate and the flow of ``P_φ(q0)``, and keeps per state the converged
         solution with the lowest predicted cost ``Ĵ = Σ τ l(q̂, u(q̂, p̂)) + g(q̂_T)``.
-        States where no start converges fall back to the flow of ``P_φ(q0)`` with zero gain
-        (i.e. plain costate feedback).
+        States where no start converges fall back to the open-loop flow of ``P_φ(q0)`` with
+        zero gain (the costates of that flow, applied at the observed states).
 
         :param q0: ``[B, n]`` states at ``t_{k0}``.
         :param k0: control index of the start (0: the episode's start).
@@ -1879,6 +1881,9 @@ class NeuralPMP(BaseAlgorithm):
         data = _validate_zip(path)
         if isinstance(path, io.BufferedIOBase):
             path.seek(0)
+        if "hamiltonian_linear_skip" not in data and "hamiltonian_linear_skip" not in kwargs:
+            # saved before the key existed: those models had no linear skip path
+            kwargs["hamiltonian_linear_skip"] = False
         if isinstance(env, str):
             env = gym.make(env)
         if env is not None and isinstance(data.get("problem_spec"), dict):

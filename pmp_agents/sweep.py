@@ -84,9 +84,11 @@ def hamiltonian_hessian(
         (grad,) = torch.autograd.grad(h(z[:, :n], z[:, n:]).sum(), z, create_graph=True)
         rows = []
         for i in range(2 * n):
-            (row,) = torch.autograd.grad(
-                grad[:, i].sum(), z, retain_graph=i < 2 * n - 1, allow_unused=True
-            )
+            row = None
+            if grad.requires_grad:  # else h is affine in z: zero Hessian
+                (row,) = torch.autograd.grad(
+                    grad[:, i].sum(), z, retain_graph=i < 2 * n - 1, allow_unused=True
+                )
             rows.append(torch.zeros_like(z) if row is None else row)
     return grad.detach(), torch.stack(rows, 1).detach()
 
@@ -222,7 +224,9 @@ def solve_extremal(
             sol, info = torch.linalg.solve_ex(mat, rhs)
             singular = singular | (info != 0)  # a conjugate point of the linearisation
             s_mat[:, j], v[:, j] = sol[..., :n], sol[..., n]
-        # rows whose sweep broke down take no step and are reported as not converged
+        # rows whose sweep broke down (or whose gains overflowed) take no step and are
+        # reported as not converged
+        singular = singular | ~torch.isfinite(s_mat).all((1, 2, 3)) | ~torch.isfinite(v).all((1, 2))
         s_mat = torch.where(singular[:, None, None, None], torch.zeros_like(s_mat), s_mat)
         v = torch.where(singular[:, None, None], torch.zeros_like(v), v)
         residual = torch.where(singular, torch.full_like(residual, torch.inf), residual)
@@ -244,6 +248,8 @@ def solve_extremal(
         d_p.append((s_mat[:, m] @ dq[..., None])[..., 0] + v[:, m])
         step_q = torch.nan_to_num(torch.stack(d_q, 1), nan=0.0, posinf=0.0, neginf=0.0)
         step_p = torch.nan_to_num(torch.stack(d_p, 1), nan=0.0, posinf=0.0, neginf=0.0)
+        step_q = torch.where(singular[:, None, None], torch.zeros_like(step_q), step_q)
+        step_p = torch.where(singular[:, None, None], torch.zeros_like(step_p), step_p)
         # per-trajectory backtracking on the squared residual
         merit = r.square().sum((1, 2)) + r_t.square().sum(1)
         merit = torch.where(torch.isfinite(merit), merit, torch.full_like(merit, torch.inf))

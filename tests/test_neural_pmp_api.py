@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 import zipfile
 
@@ -72,7 +73,15 @@ def test_bad_envs_are_rejected_with_clear_errors():
 @pytest.mark.parametrize("mode", ["sweep_feedback_midpoint", "costate_feedback_midpoint"])
 def test_predict_shapes_single_and_vectorised(model, mode):
     n, m = 2, 1
+    default = model.control_mode
     model.control_mode = mode
+    try:
+        _check_predict_shapes(model, mode, n, m)
+    finally:
+        model.control_mode = default
+
+
+def _check_predict_shapes(model, mode, n, m):
     # sweep modes carry the plan (q̂_k, p̂_k, S_k) of all N = 20 intervals; others (q̂, p̂)
     width = 1 + 20 * (2 * n + n * n) if mode.startswith("sweep") else 1 + 2 * n
     action, state = model.predict(np.zeros(n, dtype=np.float32))
@@ -94,7 +103,6 @@ def test_predict_shapes_single_and_vectorised(model, mode):
     end[:, 0] = 20
     with pytest.raises(ValueError, match="the episode of N=20 steps has ended"):
         model.predict(obs, state=end, episode_start=np.zeros(3, bool))
-    model.control_mode = NeuralPMP.PRESETS["ours"]["control_mode"]
 
 
 def test_predict_reads_time_from_observe_time_observations(model):
@@ -145,6 +153,45 @@ def test_save_load_predict_identical_and_continue(model, tmp_path):
     cont.learn(200, reset_num_timesteps=False, phase="forward")
     assert cont.num_timesteps > steps
     assert cont._iterations["forward"] > model._iterations["forward"]
+
+
+def test_load_of_a_file_saved_before_the_linear_skip_key(tmp_path):
+    """A zip written before ``hamiltonian_linear_skip`` existed (no key, no skip weights)
+    loads with its architecture (no skip path) and acts identically; an explicit
+    ``policy_kwargs`` override survives a reload."""
+    m = NeuralPMP("Pendulum-cont", policy_kwargs={"hamiltonian_linear_skip": False}, **TINY).learn(
+        phase="forward"
+    )
+    assert m.policy.hamiltonian.skip is None and m.hamiltonian_linear_skip is False
+    path = tmp_path / "new.zip"
+    m.save(path)
+    again = NeuralPMP.load(path)
+    assert again.policy.hamiltonian.skip is None
+    old = tmp_path / "old.zip"
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(old, "w") as dst:
+        for item in src.infolist():
+            raw = src.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(raw)
+                del data["hamiltonian_linear_skip"]
+                data["policy_kwargs"] = {}
+                raw = json.dumps(data).encode()
+            dst.writestr(item, raw)
+    loaded = NeuralPMP.load(old)
+    assert loaded.policy.hamiltonian.skip is None
+    obs = m.problem.sample_initial_states(3, "test", np.random.default_rng(0)).numpy()
+    np.testing.assert_array_equal(m.predict(obs)[0], loaded.predict(obs)[0])
+
+
+def test_sweep_plan_converges_on_the_trained_model(model):
+    """The default acting really uses the sweep (not its fallback): finite predicted cost,
+    nonzero gains, the plan starts at the observed state."""
+    q0 = model.problem.sample_initial_states(8, "test", np.random.default_rng(0))
+    q_hat, p_hat, gain, j = model.plan_extremal(q0)
+    assert q_hat.shape == (8, 20, 2) and p_hat.shape == (8, 20, 2) and gain.shape == (8, 20, 2, 2)
+    assert bool(torch.isfinite(j).all()), j
+    assert bool((gain.abs().amax((1, 2, 3)) > 0).all())
+    assert torch.allclose(q_hat[:, 0], q0)
 
 
 def test_load_refuses_other_grid_corrupted_and_foreign_zips(model, tmp_path):

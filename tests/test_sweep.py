@@ -118,15 +118,51 @@ def test_neighbouring_extremal_feedback_with_the_exact_h_is_optimal_on_cartpole(
     assert cost < 1e-3 * zero
 
 
-def test_backtracking_never_raises_the_residual_and_reports_non_convergence():
+def _squared_residual(pb, ex, times):
+    """Σ of the squared discrete residuals and terminal residual per trajectory (the
+    backtracking merit)."""
+    b, m1, n = ex.q.shape
+    qm = 0.5 * (ex.q[:, 1:] + ex.q[:, :-1]).reshape(-1, n)
+    pm = 0.5 * (ex.p[:, 1:] + ex.p[:, :-1]).reshape(-1, n)
+    grad, _ = hamiltonian_hessian(pb.reduced_hamiltonian, qm, pm)
+    grad = grad.reshape(b, m1 - 1, 2 * n)
+    tau = (times[1:] - times[:-1])[None, :, None]
+    r_q = ex.q[:, 1:] - ex.q[:, :-1] - tau * grad[..., n:]
+    r_p = ex.p[:, 1:] - ex.p[:, :-1] + tau * grad[..., :n]
+    r_t = ex.p[:, -1] - pb.terminal_cost_grad(ex.q[:, -1])
+    return r_q.square().sum((1, 2)) + r_p.square().sum((1, 2)) + r_t.square().sum(1)
+
+
+def test_backtracking_never_raises_the_merit_and_reports_non_convergence():
+    """From a far-off guess each Newton iteration lowers (or keeps) every trajectory's
+    squared residual; unconverged trajectories are flagged, finite, and the result after
+    enough iterations converges."""
     pb = get_problem("Pendulum-cont")
-    q0 = pb.sample_initial_states(8, "test", np.random.default_rng(0))
+    q0 = pb.sample_initial_states(32, "test", np.random.default_rng(0))
     times = torch.linspace(0.0, 1.0, 41, dtype=torch.float64)
-    p_bad = torch.full((8, 41, 2), 50.0, dtype=torch.float64)
-    one = solve_extremal(pb.reduced_hamiltonian, pb.terminal_cost, q0, times, None, p_bad, 1)
-    two = solve_extremal(pb.reduced_hamiltonian, pb.terminal_cost, q0, times, None, p_bad, 2)
-    assert bool((two.residual <= one.residual).all())
-    assert not bool(one.converged.all()) and bool(torch.isfinite(one.q).all())
+    gen = torch.Generator().manual_seed(0)
+    p_bad = 30.0 * torch.randn(32, 41, 2, dtype=torch.float64, generator=gen)
+    merits = []
+    for iters in range(4):
+        ex = solve_extremal(pb.reduced_hamiltonian, pb.terminal_cost, q0, times, None, p_bad, iters)
+        assert bool(torch.isfinite(ex.q).all() and torch.isfinite(ex.p).all())
+        merits.append(_squared_residual(pb, ex, times))
+        if iters == 0:
+            assert not bool(ex.converged.any())  # the guess itself is far from a solution
+    for a, b in zip(merits[:-1], merits[1:]):
+        assert bool((b <= a * (1 + 1e-12)).all())
+    assert bool((merits[-1] < merits[0]).all())
+    done = solve_extremal(pb.reduced_hamiltonian, pb.terminal_cost, q0, times, None, p_bad, 40)
+    assert float(done.converged.double().mean()) > 0.9, done.residual
+
+
+def test_affine_hamiltonian_has_zero_hessian():
+    q = torch.randn(3, 2, dtype=torch.float64)
+    p = torch.randn(3, 2, dtype=torch.float64)
+    grad, hess = hamiltonian_hessian(lambda q, p: p.sum(1) + 2.0 * q[:, 0], q, p)
+    assert torch.equal(hess, torch.zeros(3, 4, 4, dtype=torch.float64))
+    expected = torch.tensor([2.0, 0.0, 1.0, 1.0], dtype=torch.float64).expand(3, 4)
+    assert torch.allclose(grad, expected)
 
 
 def test_bad_inputs_are_rejected():
