@@ -59,12 +59,40 @@ class Extremal:
     iterations: int
 
 
-def _gradient(h: Hamiltonian, z: torch.Tensor, n: int) -> torch.Tensor:
-    """``∇h [P, 2n]`` at points ``z = (q, p) [P, 2n]``."""
+def _grad(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """``∇fn [P, d]`` at ``x [P, d]`` for a row-wise ``fn: [P, d] -> [P]`` (detached)."""
     with torch.enable_grad():
-        zz = z.detach().requires_grad_(True)
-        (grad,) = torch.autograd.grad(h(zz[:, :n], zz[:, n:]).sum(), zz)
+        xx = x.detach().requires_grad_(True)
+        (grad,) = torch.autograd.grad(fn(xx).sum(), xx)
     return grad
+
+
+def _grad_hess(
+    fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(∇fn [P, d], ∇²fn [P, d, d])`` at ``x [P, d]`` for a row-wise ``fn`` (detached).
+
+    Rows are independent, so one backward pass per Hessian row serves the whole batch; an
+    ``fn`` affine in ``x`` has a zero Hessian.
+    """
+    d = x.shape[1]
+    with torch.enable_grad():
+        xx = x.detach().requires_grad_(True)
+        (grad,) = torch.autograd.grad(fn(xx).sum(), xx, create_graph=True)
+        rows = []
+        for i in range(d):
+            row = None
+            if grad.requires_grad:
+                (row,) = torch.autograd.grad(
+                    grad[:, i].sum(), xx, retain_graph=i < d - 1, allow_unused=True
+                )
+            rows.append(torch.zeros_like(xx) if row is None else row)
+    return grad.detach(), torch.stack(rows, 1).detach()
+
+
+def _of_z(h: Hamiltonian, n: int) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``h`` as a function of ``z = (q, p) [P, 2n]``."""
+    return lambda z: h(z[:, :n], z[:, n:])
 
 
 def hamiltonian_hessian(
@@ -78,47 +106,28 @@ def hamiltonian_hessian(
     :return: ``(∇h [P, 2n], ∇²h [P, 2n, 2n])`` (detached); rows ``P`` are independent, so
         one backward pass per Hessian row serves the whole batch.
     """
-    n = q.shape[1]
-    with torch.enable_grad():
-        z = torch.cat([q, p], 1).detach().requires_grad_(True)
-        (grad,) = torch.autograd.grad(h(z[:, :n], z[:, n:]).sum(), z, create_graph=True)
-        rows = []
-        for i in range(2 * n):
-            row = None
-            if grad.requires_grad:  # else h is affine in z: zero Hessian
-                (row,) = torch.autograd.grad(
-                    grad[:, i].sum(), z, retain_graph=i < 2 * n - 1, allow_unused=True
-                )
-            rows.append(torch.zeros_like(z) if row is None else row)
-    return grad.detach(), torch.stack(rows, 1).detach()
+    return _grad_hess(_of_z(h, q.shape[1]), torch.cat([q, p], 1))
 
 
-def _terminal(g: Callable[[torch.Tensor], torch.Tensor], q_t: torch.Tensor):
-    """``(∇g [B, n], ∇²g [B, n, n])`` at ``q_t [B, n]``."""
-    n = q_t.shape[1]
-    with torch.enable_grad():
-        x = q_t.detach().requires_grad_(True)
-        (grad,) = torch.autograd.grad(g(x).sum(), x, create_graph=True)
-        rows = []
-        for i in range(n):
-            if grad.requires_grad:
-                (row,) = torch.autograd.grad(
-                    grad[:, i].sum(), x, retain_graph=True, allow_unused=True
-                )
-            else:  # g linear in q
-                row = None
-            rows.append(torch.zeros_like(x) if row is None else row)
-    return grad.detach(), torch.stack(rows, 1).detach()
-
-
-def _residuals(h, g_grad_fn, q, p, tau, n):
-    """Discrete residuals ``r [B, M, 2n]`` and terminal residual ``p_M − ∇g(q_M) [B, n]``."""
-    b, m1, _ = q.shape
+def _midpoints(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Interval midpoints ``z_m = (z_j + z_{j+1})/2`` flattened to ``[B·M, 2n]``."""
     zm = torch.cat([0.5 * (q[:, 1:] + q[:, :-1]), 0.5 * (p[:, 1:] + p[:, :-1])], -1)
-    grad = _gradient(h, zm.reshape(-1, 2 * n), n).reshape(b, m1 - 1, 2 * n)
+    return zm.reshape(-1, zm.shape[-1])
+
+
+def _step_residual(q, p, grad, tau) -> torch.Tensor:
+    """``r_j = z_{j+1} − z_j − τ_j 𝕁 ∇h(z_m) [B, M, 2n]`` for ``grad = ∇h(z_m) [B, M, 2n]``."""
+    n = q.shape[-1]
     flow = torch.cat([grad[..., n:], -grad[..., :n]], -1)  # 𝕁 ∇h
     dz = torch.cat([q[:, 1:] - q[:, :-1], p[:, 1:] - p[:, :-1]], -1)
-    return dz - tau[None, :, None] * flow, p[:, -1] - g_grad_fn(q[:, -1])
+    return dz - tau[None, :, None] * flow
+
+
+def _residuals(h, terminal_cost, q, p, tau):
+    """Discrete residuals ``r [B, M, 2n]`` and terminal residual ``p_M − ∇g(q_M) [B, n]``."""
+    b, m1, n = q.shape
+    grad = _grad(_of_z(h, n), _midpoints(q, p)).reshape(b, m1 - 1, 2 * n)
+    return _step_residual(q, p, grad, tau), p[:, -1] - _grad(terminal_cost, q[:, -1])
 
 
 def _max_abs(r: torch.Tensor, r_t: torch.Tensor) -> torch.Tensor:
@@ -176,26 +185,15 @@ def solve_extremal(
     jmat[:n, n:] = torch.eye(n, dtype=dtype)
     jmat[n:, :n] = -torch.eye(n, dtype=dtype)
 
-    def g_grad(x: torch.Tensor) -> torch.Tensor:
-        with torch.enable_grad():
-            xx = x.detach().requires_grad_(True)
-            (gr,) = torch.autograd.grad(terminal_cost(xx).sum(), xx)
-        return gr
-
     gain = torch.zeros(b, m + 1, n, n, dtype=dtype)
     residual = torch.full((b,), torch.inf, dtype=dtype)
     iterations = 0
     for it in range(max_iter + 1):
         iterations = it
-        zm_q = 0.5 * (q[:, 1:] + q[:, :-1])
-        zm_p = 0.5 * (p[:, 1:] + p[:, :-1])
-        grad, hess = hamiltonian_hessian(hamiltonian, zm_q.reshape(-1, n), zm_p.reshape(-1, n))
-        grad = grad.reshape(b, m, 2 * n)
+        grad, hess = _grad_hess(_of_z(hamiltonian, n), _midpoints(q, p))
         hess = hess.reshape(b, m, 2 * n, 2 * n)
-        flow = grad @ jmat.T  # 𝕁 ∇h
-        dz = torch.cat([q[:, 1:] - q[:, :-1], p[:, 1:] - p[:, :-1]], -1)
-        r = dz - tau[None, :, None] * flow
-        g_t, g_tt = _terminal(terminal_cost, q[:, -1])
+        r = _step_residual(q, p, grad.reshape(b, m, 2 * n), tau)
+        g_t, g_tt = _grad_hess(terminal_cost, q[:, -1])
         r_t = p[:, -1] - g_t
         residual = _max_abs(r, r_t)
         # linearised step: (I − τ/2 𝕁H) δz_{j+1} = (I + τ/2 𝕁H) δz_j − r_j
@@ -259,7 +257,7 @@ def solve_extremal(
         for _ in range(max_halvings + 1):
             trial_q = q + alpha[:, None, None] * step_q
             trial_p = p + alpha[:, None, None] * step_p
-            tr, tr_t = _residuals(hamiltonian, g_grad, trial_q, trial_p, tau, n)
+            tr, tr_t = _residuals(hamiltonian, terminal_cost, trial_q, trial_p, tau)
             trial_merit = tr.square().sum((1, 2)) + tr_t.square().sum(1)
             ok = ~accepted & torch.isfinite(trial_merit) & (trial_merit < merit)
             new_q[ok], new_p[ok] = trial_q[ok], trial_p[ok]
