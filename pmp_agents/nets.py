@@ -70,6 +70,31 @@ def _activation_derivative(act: nn.Module, a: torch.Tensor, z: torch.Tensor) -> 
     raise TypeError(f"no derivative known for activation {type(act).__name__}.")
 
 
+def _hidden_pass(seq: nn.Sequential, x: torch.Tensor):
+    """Run an :func:`mlp` up to its last linear layer, keeping every activation derivative.
+
+    :return: ``(linears, derivs, z)``: the linear layers, ``act'(a)`` of each hidden layer,
+        and the last hidden activation ``z`` (the input of ``linears[-1]``).
+    """
+    layers = list(seq)
+    linears = [mod for mod in layers if isinstance(mod, nn.Linear)]
+    acts = [mod for mod in layers if not isinstance(mod, nn.Linear)]
+    derivs = []
+    z = x
+    for lin, act in zip(linears[:-1], acts):
+        pre = torch.nn.functional.linear(z, lin.weight, lin.bias)
+        z = act(pre)
+        derivs.append(_activation_derivative(act, pre, z))
+    return linears, derivs, z
+
+
+def _pull_back(linears, derivs, g: torch.Tensor) -> torch.Tensor:
+    """Cotangent ``g [B, d_L]`` at the last hidden activation -> cotangent of the input."""
+    for lin, d in zip(reversed(linears[:-1]), reversed(derivs)):
+        g = (g * d) @ lin.weight
+    return g
+
+
 class _Scaled(nn.Module):
     """Holds the fixed normalisation buffers of a net."""
 
@@ -126,18 +151,8 @@ class HamiltonianNet(_Scaled):
         tiny nets (see ``pmp_agents/benchmark/neural_pmp_speed.py``).
         """
         x = torch.cat([(q - self.q_shift) / self.q_scale, p / self.p_scale], dim=-1)
-        layers = list(self.net)
-        linears = [m for m in layers if isinstance(m, nn.Linear)]
-        acts = [m for m in layers if not isinstance(m, nn.Linear)]
-        derivs = []
-        z = x
-        for lin, act in zip(linears[:-1], acts):
-            a = torch.nn.functional.linear(z, lin.weight, lin.bias)
-            z = act(a)
-            derivs.append(_activation_derivative(act, a, z))
-        g = linears[-1].weight.expand(x.shape[0], -1)  # [B, d_L]
-        for lin, d in zip(reversed(linears[:-1]), reversed(derivs)):
-            g = (g * d) @ lin.weight
+        linears, derivs, _ = _hidden_pass(self.net, x)
+        g = _pull_back(linears, derivs, linears[-1].weight.expand(x.shape[0], -1))
         n = self.state_dim
         return self.h_scale * g[:, :n] / self.q_scale, self.h_scale * g[:, n:] / self.p_scale
 
@@ -327,15 +342,7 @@ class ControlAffineHamiltonianNet(_Scaled):
         """
         n, m = self.state_dim, self.control_dim
         x = (q - self.q_shift) / self.q_scale
-        layers = list(self.body)
-        linears = [mod for mod in layers if isinstance(mod, nn.Linear)]
-        acts = [mod for mod in layers if not isinstance(mod, nn.Linear)]
-        derivs = []
-        z = x
-        for lin, act in zip(linears[:-1], acts):
-            pre = torch.nn.functional.linear(z, lin.weight, lin.bias)
-            z = act(pre)
-            derivs.append(_activation_derivative(act, pre, z))
+        linears, derivs, z = _hidden_pass(self.body, x)
         out = torch.nn.functional.linear(z, linears[-1].weight, linears[-1].bias)
         if self.skip is not None:
             out = out + self.skip((q - self.q_shift) / self.skip_scale)
@@ -348,10 +355,7 @@ class ControlAffineHamiltonianNet(_Scaled):
         co_b = (p[:, :, None] * u[:, None, :]) * self.input_scale[:, None]
         co_l = self.cost_scale.expand(q.shape[0], 1)
         co = torch.cat([co_a, co_b.reshape(-1, n * m), co_l], 1)
-        g = co @ linears[-1].weight
-        for lin, d in zip(reversed(linears[:-1]), reversed(derivs)):
-            g = (g * d) @ lin.weight
-        g = g / self.q_scale
+        g = _pull_back(linears, derivs, co @ linears[-1].weight) / self.q_scale
         if self.skip is not None:
             g = g + (co @ self.skip.weight) / self.skip_scale
         return g, h_p
