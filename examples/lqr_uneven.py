@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
 
     problem = LQRUnevenProblem(r=args.r, s=args.s)
     riccati = problem.riccati()
-    model = DiscretePMP(problem, n_iterations=args.iterations, seed=args.seed)
+    model = DiscretePMP(problem, n_iterations=args.iterations, eval_interval=1, seed=args.seed)
     tic = time.perf_counter()
     model.learn()
     train_s = time.perf_counter() - tic

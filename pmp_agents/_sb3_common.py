@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+import functools
+from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
-from stable_baselines3.common.callbacks import ProgressBarCallback
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import (
     DummyVecEnv,
     VecEnv,
@@ -16,7 +21,13 @@ from stable_baselines3.common.vec_env import (
 
 from pmp_agents.envs import ENV_IDS, ControlProblem
 
-__all__ = ["REQUIRED_PROBLEM_MEMBERS", "TimestepProgressBar", "problem_of_env"]
+__all__ = [
+    "REQUIRED_PROBLEM_MEMBERS",
+    "advance_timesteps",
+    "one_thread",
+    "single_threaded",
+    "problem_of_env",
+]
 
 #: members a control problem must offer (SPEC §2); checked when an algorithm gets an env
 REQUIRED_PROBLEM_MEMBERS = (
@@ -39,17 +50,58 @@ REQUIRED_PROBLEM_MEMBERS = (
 )
 
 
-class TimestepProgressBar(ProgressBarCallback):
-    """SB3's progress bar, advanced by the timesteps of each iteration (not by ``n_envs``)."""
+def advance_timesteps(model: Any, callback: BaseCallback, new: int) -> bool:
+    """Credit ``new`` counted timesteps to ``model`` on SB3's schedule.
 
-    def _on_training_start(self) -> None:
-        super()._on_training_start()
-        self._last = self.model.num_timesteps
+    SB3's callbacks count ``on_step`` calls (``EvalCallback(eval_freq)``,
+    ``CheckpointCallback(save_freq)``), one per ``n_envs`` env steps. Here
+    ``model.num_timesteps`` grows by ``n_envs`` per ``on_step`` call until the ``new``
+    timesteps are credited (the last call takes the remainder), so ``n_calls · n_envs``
+    tracks ``num_timesteps`` as with PPO. ``locals`` carry ``dones`` (no episode ends inside
+    an iteration) and ``infos``. Returns False as soon as a callback asks to stop (the
+    remaining timesteps are still credited: they were spent).
+    """
+    n_envs = max(int(getattr(model, "n_envs", 1) or 1), 1)
+    locals_ = {"dones": np.zeros(n_envs, dtype=bool), "infos": [{} for _ in range(n_envs)]}
+    callback.update_locals(locals_)
+    target = model.num_timesteps + int(new)
+    keep_going = True
+    while model.num_timesteps < target:
+        model.num_timesteps = min(model.num_timesteps + n_envs, target)
+        if not callback.on_step():
+            keep_going = False
+            break
+    model.num_timesteps = max(model.num_timesteps, target)
+    return keep_going
 
-    def _on_step(self) -> bool:
-        self.pbar.update(self.model.num_timesteps - self._last)
-        self._last = self.model.num_timesteps
-        return True
+
+@contextlib.contextmanager
+def one_thread() -> Iterator[None]:
+    """Run the block with one torch thread and restore the caller's setting.
+
+    The nets are tiny: their cost is per-op overhead, and several threads contending with
+    another process on a 2-core machine ran many times slower than one thread (measured
+    in ``pmp_agents/benchmark/threads.py``).
+    """
+    before = torch.get_num_threads()
+    if before != 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if before != 1:
+            torch.set_num_threads(before)
+
+
+def single_threaded(method):
+    """Decorator: run ``method`` inside :func:`one_thread`."""
+
+    @functools.wraps(method)
+    def wrapper(*args, **kwargs):
+        with one_thread():
+            return method(*args, **kwargs)
+
+    return wrapper
 
 
 def _wrapper_error(algo: str, wrapper: Any) -> ValueError:

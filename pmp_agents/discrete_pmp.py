@@ -38,16 +38,18 @@ from stable_baselines3.common.callbacks import (
     BaseCallback,
     CallbackList,
     ConvertCallback,
+    ProgressBarCallback,
 )
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
-from pmp_agents._sb3_common import TimestepProgressBar, problem_of_env
+from pmp_agents._sb3_common import advance_timesteps, problem_of_env, single_threaded
 from pmp_agents.envs import ControlEnv, ControlProblem, resolve_problem
 from pmp_agents.envs import make as make_env
 from pmp_agents.envs import rollout as true_rollout
+from pmp_agents.envs.access import AccessCounts, SystemAccess
 
 __all__ = [
     "ControlSequencePolicy",
@@ -206,6 +208,21 @@ def discrete_adjoint(
         ps.append(p)
         hus.append(h_u)
     return th.stack(ps[::-1], 1), th.stack(hus[::-1], 1)
+
+
+class _CountedModel:
+    """The true problem as :func:`euler_rollout` and :func:`discrete_adjoint` see it during
+    ``learn``: declared members of the access layer, and ``f`` with its graph, counted
+    (level ``"jacobians"``: DiscretePMP differentiates the true dynamics by design)."""
+
+    def __init__(self, access: SystemAccess) -> None:
+        self._access = access
+        self.time_grid = access.time_grid
+        self.state_dim, self.control_dim = access.state_dim, access.control_dim
+        self.dynamics = access.dynamics_with_graph
+        self.running_cost = access.running_cost
+        self.terminal_cost = access.terminal_cost
+        self.terminal_cost_grad = access.terminal_cost_grad
 
 
 def pmp_loss(h_u: th.Tensor) -> th.Tensor:
@@ -368,8 +385,11 @@ class DiscretePMP(BaseAlgorithm):
     :param differentiate_costates: backpropagate the PMP loss through the costates
         ``p_{k+1}(q(θ))`` (default; required when ``H_u`` does not contain ``u``, as at r = 0);
         False treats them as constants (ablation).
-    :param n_eval_states: size of the fixed ``"test"``-split batch for ``eval/cost``.
+    :param n_eval_states: size of the fixed batch of validation states (the test
+        distribution drawn with ``eval_seed``, never the benchmark's test seed 0) behind
+        ``eval/cost``; its rollouts inside ``learn`` are counted.
     :param eval_seed: seed of that batch.
+    :param eval_interval: iterations between those evaluations (and log dumps).
     :param env_kwargs: kwargs for an env id (``DiscretePMP("LQR-uneven", env_kwargs={"r": .1})``).
     :param policy_kwargs: kwargs of the policy (``net_arch``, ``activation_fn``, ...).
     :param tensorboard_log: TensorBoard log folder (None: no TensorBoard).
@@ -377,9 +397,14 @@ class DiscretePMP(BaseAlgorithm):
     :param seed: seed of the networks and of the training states.
     :param device: torch device of the network (``"auto"``).
 
-    Timesteps: one timestep is one query of ``(f, l)`` at one point, so one iteration costs
-    ``batch_size·N·gradient_steps``; ``learn(total_timesteps)`` runs
-    ``ceil(total_timesteps / that)`` iterations. Callbacks' ``on_step`` runs once per iteration.
+    Timesteps (SPEC §8): one timestep is one counted evaluation of the true ``f``. DiscretePMP
+    differentiates the true dynamics by design (access level ``"jacobians"``): each point of
+    the Euler rollout counts its value and its Jacobian, ``1 + n + m``, so one iteration costs
+    :attr:`timesteps_per_iteration` ``= batch_size·N·gradient_steps·(1 + n + m)``, plus the
+    validation rollouts every ``eval_interval`` iterations; ``learn(total_timesteps)`` runs
+    ``ceil(total_timesteps / timesteps_per_iteration)`` iterations. Callbacks follow SB3's
+    schedule (one ``on_step`` per ``n_envs`` counted evaluations); :attr:`access_counts`
+    has the tally.
 
     TensorBoard keys: ``train/loss_pmp``, ``train/cost`` (mean Euler-model J of the batch),
     ``train/loss`` (the optimised one), ``train/hu_abs_max``, ``train/grad_norm``,
@@ -404,8 +429,9 @@ class DiscretePMP(BaseAlgorithm):
         n_iterations: int = PAPER_ITERATIONS,
         loss: str = "pmp",
         differentiate_costates: bool = True,
-        n_eval_states: int = 500,
-        eval_seed: int = 0,
+        n_eval_states: int = 64,
+        eval_seed: int = 7919,
+        eval_interval: int = 10,
         env_kwargs: dict[str, Any] | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
@@ -426,6 +452,7 @@ class DiscretePMP(BaseAlgorithm):
             ("gradient_steps", gradient_steps),
             ("n_iterations", n_iterations),
             ("n_eval_states", n_eval_states),
+            ("eval_interval", eval_interval),
         ):
             if isinstance(value, bool) or int(value) != value or value < 1:
                 raise ValueError(f"{name} must be a positive integer; received {value!r}.")
@@ -438,6 +465,8 @@ class DiscretePMP(BaseAlgorithm):
         self.differentiate_costates = bool(differentiate_costates)
         self.n_eval_states = int(n_eval_states)
         self.eval_seed = int(eval_seed)
+        self.eval_interval = int(eval_interval)
+        self._counts = AccessCounts()
         self.problem_spec: tuple[str, dict[str, Any]] | None = None
         self.plan_grid: list[float] | None = None  # the time grid F_θ plans on (saved)
         self.observe_time: bool = False
@@ -504,10 +533,10 @@ class DiscretePMP(BaseAlgorithm):
             num_steps=len(self._grid) - 1,
             **self.policy_kwargs,
         ).to(self.device)
-        eval_rng = np.random.default_rng(self.eval_seed)
-        self._eval_states = self.problem.sample_initial_states(
-            self.n_eval_states, "test", eval_rng
-        ).to(th.float64)
+        self._access = SystemAccess(self.problem, "jacobians", self._counts)
+        self._eval_states = self._access.initial_states(
+            self.n_eval_states, "validation", np.random.default_rng(self.eval_seed)
+        )
         self._warned_stateless = False
         self._stateless_calls = 0
 
@@ -522,6 +551,7 @@ class DiscretePMP(BaseAlgorithm):
         return [
             *super()._excluded_save_params(),
             "problem",
+            "_access",
             "_eval_states",
             "_grid",
             "_warned_stateless",
@@ -546,6 +576,17 @@ class DiscretePMP(BaseAlgorithm):
         super().set_env(env, force_reset=force_reset)
         self.problem, self.observe_time = problem, observe_time
         self.problem_spec = (problem.spec_id, problem.config())
+        self._access = SystemAccess(problem, "jacobians", self._counts)
+
+    @property
+    def access_counts(self) -> dict[str, int]:
+        """What ``learn`` took from the true system (SPEC §8; level ``"jacobians"``): see
+        :class:`~pmp_agents.envs.access.AccessCounts`."""
+        return self._counts.as_dict()
+
+    @property
+    def access_level(self) -> str:
+        return "jacobians"
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
         if isinstance(callback, list):
@@ -553,15 +594,19 @@ class DiscretePMP(BaseAlgorithm):
         if not isinstance(callback, BaseCallback):
             callback = ConvertCallback(callback)
         if progress_bar:
-            callback = CallbackList([callback, TimestepProgressBar()])
+            callback = CallbackList([callback, ProgressBarCallback()])
         callback.init_callback(self)
         return callback
 
     # ------------------------------------------------------------------ training
     @property
     def timesteps_per_iteration(self) -> int:
-        """Black-box queries per iteration: ``batch_size · N · gradient_steps``."""
-        return self.batch_size * (len(self._grid) - 1) * self.gradient_steps
+        """Counted evaluations of ``f`` per training iteration: every Euler step of every
+        gradient step evaluates ``f`` with its graph, ``1 + n + m`` each:
+        ``batch_size · N · gradient_steps · (1 + n + m)``."""
+        pb = self.problem
+        per_point = 1 + pb.state_dim + pb.control_dim
+        return self.batch_size * (len(self._grid) - 1) * self.gradient_steps * per_point
 
     @property
     def eval_states(self) -> th.Tensor:
@@ -578,12 +623,13 @@ class DiscretePMP(BaseAlgorithm):
         with th.no_grad():
             return self.policy(q0.to(self.device)).to(th.float64).cpu()
 
-    def _losses(self, q0: th.Tensor, train: bool) -> dict[str, th.Tensor]:
+    def _losses(self, q0: th.Tensor, train: bool, model: Any = None) -> dict[str, th.Tensor]:
+        model = self.problem if model is None else model
         controls = self.policy(q0.to(self.device)).to(th.float64).cpu()
-        traj = euler_rollout(self.problem, q0, controls)
+        traj = euler_rollout(model, q0, controls)
         need_graph = train and self.loss == "pmp"
         _, h_u = discrete_adjoint(
-            self.problem,
+            model,
             traj,
             create_graph=need_graph,
             detach_costates=not self.differentiate_costates,
@@ -611,11 +657,11 @@ class DiscretePMP(BaseAlgorithm):
         """One iteration: a fresh batch of train states and ``gradient_steps`` Adam steps."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        q0 = self.problem.sample_initial_states(self.batch_size, "train", self._rng)
-        q0 = th.as_tensor(q0, dtype=th.float64)
+        q0 = self._access.initial_states(self.batch_size, "train", self._rng)
+        model = _CountedModel(self._access)
         stats: dict[str, float] = {}
         for _ in range(self.gradient_steps):
-            values = self._losses(q0, train=True)
+            values = self._losses(q0, train=True, model=model)
             self._check_finite(values, q0)
             self.policy.optimizer.zero_grad()
             values["loss"].backward()
@@ -632,8 +678,11 @@ class DiscretePMP(BaseAlgorithm):
             stats["grad_norm"] = float(grad_norm)
         return stats
 
-    def evaluate(self, q0: th.Tensor | None = None) -> dict[str, float]:
-        """Mean cost of the plans on ``q0`` (default: the fixed eval batch).
+    def evaluate(self, q0: th.Tensor | None = None, _counted: bool = False) -> dict[str, float]:
+        """Mean cost of the plans on ``q0`` (default: the fixed validation batch).
+
+        A measurement, not learning: not counted, except for the evaluations ``learn``
+        itself runs (``eval/`` scalars), which go through the counted access layer.
 
         :return: ``cost`` (true dynamics, the env's integrator), ``cost_euler_model`` and
             ``loss_pmp`` (Euler model).
@@ -642,14 +691,21 @@ class DiscretePMP(BaseAlgorithm):
         self.policy.set_training_mode(False)
         controls = self.plan(q0)
         with th.no_grad():
-            true_cost = true_rollout(self.problem, q0, controls, compute_eval=False).total_cost
-        values = self._losses(q0, train=False)
+            if _counted:
+                run = self._access.rollout(q0, controls=controls)
+            else:
+                run = true_rollout(self.problem, q0, controls, compute_eval=False)
+        true_cost = run.total_cost
+        values = self._losses(
+            q0, train=False, model=_CountedModel(self._access) if _counted else None
+        )
         return {
             "cost": float(true_cost.mean()),
             "cost_euler_model": float(values["cost"].detach()),
             "loss_pmp": float(values["loss_pmp"].detach()),
         }
 
+    @single_threaded
     def learn(
         self: SelfDiscretePMP,
         total_timesteps: int | None = None,
@@ -661,9 +717,10 @@ class DiscretePMP(BaseAlgorithm):
     ) -> SelfDiscretePMP:
         """Train ``F_θ``.
 
-        :param total_timesteps: black-box queries to spend (see the class docstring); None runs
-            ``n_iterations`` iterations (the paper's 100 × 1600 states by default).
-        :param callback: SB3 callback(s); ``on_step`` runs once per iteration.
+        :param total_timesteps: counted evaluations of ``f`` to spend (see the class
+            docstring); None runs ``n_iterations`` iterations (the paper's 100 × 1600 states).
+        :param callback: SB3 callback(s), on SB3's schedule: one ``on_step`` per ``n_envs``
+            counted evaluations of ``f``.
         :param log_interval: dump the logs every this many iterations.
         :param tb_log_name: TensorBoard run name.
         :param reset_num_timesteps: restart the timestep counter (False continues it).
@@ -687,21 +744,28 @@ class DiscretePMP(BaseAlgorithm):
             self.training_history = []
         callback.on_training_start(locals(), globals())
         start = time.perf_counter()
-        for _ in range(n_iter):
+        for it in range(n_iter):
+            callback.on_rollout_start()
             tic = time.perf_counter()
+            before = self._counts.total
             stats = self.train()
             self._iterations += 1
-            self.num_timesteps += per_iter
+            keep_going = advance_timesteps(self, callback, self._counts.total - before)
             self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
-            iter_time = time.perf_counter() - tic
-            stats["iteration_s"] = iter_time
-            if log_interval is not None and self._iterations % log_interval == 0:
-                ev = self.evaluate()
+            stats["iteration_s"] = time.perf_counter() - tic
+            last = it == n_iter - 1 or not keep_going
+            if self._iterations % self.eval_interval == 0 or last:
+                before = self._counts.total
+                ev = self.evaluate(_counted=True)
+                keep_going = advance_timesteps(self, callback, self._counts.total - before) and (
+                    keep_going
+                )
                 stats.update({f"eval_{k}": v for k, v in ev.items()})
+            if log_interval is not None and (self._iterations % log_interval == 0 or last):
                 self._log(stats, start)
             self.training_history.append({"iteration": self._iterations, **stats})
-            callback.update_locals(locals())
-            if not callback.on_step():
+            callback.on_rollout_end()
+            if not keep_going:
                 break
         callback.on_training_end()
         return self
@@ -713,10 +777,13 @@ class DiscretePMP(BaseAlgorithm):
             "train/learning_rate", self.lr_schedule(self._current_progress_remaining)
         )
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("eval/cost", stats["eval_cost"])
-        self.logger.record("eval/loss_pmp", stats["eval_loss_pmp"])
-        if self.problem.integrator != "euler":
-            self.logger.record("eval/cost_euler_model", stats["eval_cost_euler_model"])
+        if "eval_cost" in stats:
+            self.logger.record("eval/cost", stats["eval_cost"])
+            self.logger.record("eval/loss_pmp", stats["eval_loss_pmp"])
+            if self.problem.integrator != "euler":
+                self.logger.record("eval/cost_euler_model", stats["eval_cost_euler_model"])
+        for key, value in self._counts.as_dict().items():
+            self.logger.record(f"access/{key}", value)
         elapsed = max(time.perf_counter() - start, 1e-9)
         self.logger.record("time/iterations", self._iterations, exclude="tensorboard")
         self.logger.record("time/iteration_s", stats["iteration_s"])
@@ -727,6 +794,7 @@ class DiscretePMP(BaseAlgorithm):
         self.logger.dump(step=self.num_timesteps)
 
     # ------------------------------------------------------------------ acting
+    @single_threaded
     def predict(
         self,
         observation: np.ndarray | dict[str, np.ndarray],

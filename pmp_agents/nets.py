@@ -25,6 +25,7 @@ __all__ = [
     "HamiltonianNet",
     "ControlAffineHamiltonianNet",
     "AdjointNet",
+    "InputGainNet",
     "HamiltonianEncoder",
     "HamiltonianDecoder",
 ]
@@ -187,6 +188,39 @@ class AdjointNet(_Scaled):
             tt = tt.reshape(-1, 1).expand(q.shape[0], 1)
             x = torch.cat([x, tt], dim=-1)
         return self.p_scale * self.net(x)
+
+
+class InputGainNet(_Scaled):
+    """The learned input matrix ``B̂(q) ≈ f_u(q) [B, n, m]`` of a control-affine problem,
+    the paper preset's source of ``u* = clip(−½ R⁻¹ B̂ᵀ p)`` (its MLP ``h_θ`` carries no
+    ``f_u``; acting must not ask the true system for one, SPEC §8). Trained on ``f_u``
+    labels from counted differences of ``f`` in ``u``.
+
+    :param state_dim: ``n``.
+    :param control_dim: ``m``.
+    :param hidden: hidden widths.
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        control_dim: int,
+        hidden: Sequence[int] = (32, 32),
+        activation: str = "tanh",
+    ) -> None:
+        super().__init__(state_dim)
+        self.control_dim = int(control_dim)
+        self.net = mlp(state_dim, hidden, state_dim * control_dim, activation)
+        self.register_buffer("output_scale", torch.ones(state_dim))
+
+    def set_output_scale(self, scale: torch.Tensor) -> None:
+        """Typical ``|f_u|`` per state component ``[n]`` (positive)."""
+        self.output_scale.copy_(torch.as_tensor(scale, dtype=self.output_scale.dtype))
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        """``q [B, n]`` → ``B̂(q) [B, n, m]``."""
+        out = self.net((q - self.q_shift) / self.q_scale)
+        return out.reshape(-1, self.state_dim, self.control_dim) * self.output_scale[:, None]
 
 
 class HamiltonianEncoder(_Scaled):

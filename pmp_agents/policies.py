@@ -1,9 +1,8 @@
 """``HamiltonianPolicy``: every network of NeuralPMP in one SB3 ``BasePolicy``.
 
 Holding all nets in one module lets SB3's save hooks (``state_dict``) see them. Acting
-(control modes, the recurrent ``(k, q̂, p̂)`` state) is implemented by
-:meth:`HamiltonianPolicy.control_step`, which :meth:`pmp_agents.neural_pmp.NeuralPMP.predict`
-calls; the policy's own stateless ``_predict`` acts with adjoint feedback.
+(the recurrent state, the acting rules) lives in :mod:`pmp_agents.controllers`; the policy
+supplies the model's own minimising control :meth:`HamiltonianPolicy.control`.
 """
 
 from __future__ import annotations
@@ -22,6 +21,7 @@ from pmp_agents.nets import (
     HamiltonianDecoder,
     HamiltonianEncoder,
     HamiltonianNet,
+    InputGainNet,
 )
 
 __all__ = ["HamiltonianPolicy", "PAPER_ARCHITECTURES", "default_architecture"]
@@ -91,7 +91,7 @@ class HamiltonianPolicy(BasePolicy):
     """All NeuralPMP networks (SB3 ``BasePolicy``).
 
     Members: ``hamiltonian`` (``h_θ``, phase 1), ``adjoint`` (``P_φ(q0)``),
-    ``time_adjoint`` (``P(q, t)``, used by the ``time_adjoint_feedback`` modes),
+    ``input_gain`` (``B̂(q)``, only with the MLP ``h_θ``: the source of its ``u*``),
     ``encoder``/``decoder``/``decoder_hamiltonian`` (phase 2: ``E``, ``D``, ``h_λ``).
 
     :param observation_space: the env's observation space (``[n]`` or ``[n + 1]``).
@@ -99,15 +99,17 @@ class HamiltonianPolicy(BasePolicy):
     :param lr_schedule: SB3 schedule (unused; optimizers are built by the algorithm).
     :param state_dim: ``n``.
     :param hamiltonian_hidden: hidden widths of ``h_θ`` and ``h_λ``.
-    :param adjoint_hidden: hidden widths of ``P_φ`` and ``P(q, t)``.
+    :param adjoint_hidden: hidden widths of ``P_φ``.
     :param latent_dim: phase-2 latent size ``d``.
     :param decoder_hidden: hidden widths of ``D``.
     :param encoder_shared: shared hidden widths of ``E``.
     :param encoder_mean_hidden: hidden widths of the mean head.
     :param encoder_logvar_hidden: hidden widths of the log-variance head.
     :param activation: activation of every net (smooth: ``"tanh"`` default).
+    :param hamiltonian_structure: ``"mlp"`` or ``"control_affine"``.
     :param hamiltonian_linear_skip: give the control-affine ``h_θ``/``h_λ`` a linear skip
         path of ``q`` (see :class:`~pmp_agents.nets.ControlAffineHamiltonianNet`).
+    :param control_weights: the problem's declared ``R`` (length ``m``, all > 0).
     """
 
     def __init__(
@@ -135,40 +137,43 @@ class HamiltonianPolicy(BasePolicy):
                 f"unknown policy_kwargs {sorted(unused)}; valid keys: {', '.join(_ARCH_KEYS)}."
             )
         n = int(state_dim if state_dim is not None else observation_space.shape[0])
+        m = int(action_space.shape[0])
         self.state_dim = n
         if hamiltonian_structure not in HAMILTONIAN_STRUCTURES:
             raise ValueError(
                 f"unknown hamiltonian_structure {hamiltonian_structure!r}; valid: "
                 f"{', '.join(HAMILTONIAN_STRUCTURES)}."
             )
-        if hamiltonian_structure == "control_affine" and control_weights is None:
+        if control_weights is None:
             raise ValueError(
-                "hamiltonian_structure='control_affine' needs the problem's control_weights "
-                "(a control-affine problem with quadratic control cost); use 'mlp' otherwise."
+                "HamiltonianPolicy needs the problem's control_weights R (a control-affine "
+                "problem with quadratic control cost): its u* = clip(−½ R⁻¹ B̂ᵀp) comes from "
+                "the learned model."
             )
+        low = action_space.low.astype(float).tolist()
+        high = action_space.high.astype(float).tolist()
 
         def make_h():
             if hamiltonian_structure == "mlp":
                 return HamiltonianNet(n, hamiltonian_hidden, activation)
             return ControlAffineHamiltonianNet(
-                n,
-                action_space.shape[0],
-                hamiltonian_hidden,
-                activation,
-                control_weights,
-                action_space.low.astype(float).tolist(),
-                action_space.high.astype(float).tolist(),
+                n, m, hamiltonian_hidden, activation, control_weights, low, high,
                 linear_skip=hamiltonian_linear_skip,
-            )
+            )  # fmt: skip
 
         self.hamiltonian = make_h()
         self.adjoint = AdjointNet(n, adjoint_hidden, activation)
-        self.time_adjoint = AdjointNet(n, adjoint_hidden, activation, time_input=True)
+        self.input_gain = (
+            InputGainNet(n, m, (32, 32), activation) if hamiltonian_structure == "mlp" else None
+        )
         self.encoder = HamiltonianEncoder(
             n, latent_dim, encoder_shared, encoder_mean_hidden, encoder_logvar_hidden, activation
         )
         self.decoder = HamiltonianDecoder(n, latent_dim, decoder_hidden, activation)
         self.decoder_hamiltonian = make_h()
+        self.register_buffer("control_weights", torch.as_tensor(control_weights).double())
+        self.register_buffer("control_low", torch.as_tensor(low).double())
+        self.register_buffer("control_high", torch.as_tensor(high).double())
         self.arch = {
             "hamiltonian_hidden": tuple(hamiltonian_hidden),
             "adjoint_hidden": tuple(adjoint_hidden),
@@ -180,9 +185,9 @@ class HamiltonianPolicy(BasePolicy):
             "activation": activation,
             "hamiltonian_structure": hamiltonian_structure,
             "hamiltonian_linear_skip": bool(hamiltonian_linear_skip),
-            "control_weights": None if control_weights is None else list(control_weights),
+            "control_weights": list(control_weights),
         }
-        # set by the algorithm: the acting Hamiltonian ("phase1" -> h_θ, "phase2" -> h_λ)
+        # set by the algorithm: the acting Hamiltonian (False -> h_θ, True -> h_λ)
         self.use_decoder_hamiltonian = False
         self.optimizer_hamiltonian: torch.optim.Optimizer | None = None
         self.optimizer_adjoint: torch.optim.Optimizer | None = None
@@ -199,12 +204,13 @@ class HamiltonianPolicy(BasePolicy):
         for net in (
             self.hamiltonian,
             self.adjoint,
-            self.time_adjoint,
+            self.input_gain,
             self.encoder,
             self.decoder,
             self.decoder_hamiltonian,
         ):
-            net.set_scales(q_shift, q_scale, p_scale)
+            if net is not None:
+                net.set_scales(q_shift, q_scale, p_scale)
 
     @property
     def acting_hamiltonian(self) -> HamiltonianNet:
@@ -214,6 +220,21 @@ class HamiltonianPolicy(BasePolicy):
     @property
     def dtype(self) -> torch.dtype:
         return self.hamiltonian.q_scale.dtype
+
+    def control(self, q: torch.Tensor, p: torch.Tensor, h: Any = None) -> torch.Tensor:
+        """The model's own ``u*(q, p) = argmin_{u ∈ box} (p·f̂(q, u) + R u²)`` ``[B, m]``.
+
+        The structured ``h`` minimises over its own ``B(q)``; with the MLP ``h`` the input
+        matrix is ``B̂(q)`` of :attr:`input_gain`. Never the true ``f_u`` (SPEC §8).
+
+        :param h: the Hamiltonian net whose model is used (default: the acting one).
+        """
+        h = self.acting_hamiltonian if h is None else h
+        if hasattr(h, "control"):
+            return h.control(q, p)
+        b = torch.einsum("bnm,bn->bm", self.input_gain(q), p)
+        u = -0.5 * b / self.control_weights
+        return torch.maximum(torch.minimum(u, self.control_high), self.control_low)
 
     # ------------------------------------------------------------------ acting
     def initial_costate(
@@ -242,71 +263,8 @@ class HamiltonianPolicy(BasePolicy):
             back = hamiltonian_flow(h, q_t, p_t, grid.flip(0), create_graph=False, **kw)
             return back.p[:, -1]
 
-    def control_step(
-        self,
-        problem: Any,
-        q_obs: torch.Tensor,
-        k: torch.Tensor,
-        q_hat: torch.Tensor,
-        p_hat: torch.Tensor,
-        start: torch.Tensor,
-        mode: str,
-        deterministic: bool = True,
-        solver: dict[str, Any] | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One control interval for a batch.
-
-        :param problem: the control problem (grid, ``u*``).
-        :param q_obs: observed states ``[B, n]``.
-        :param k: control indices ``[B]`` (long), ``0 ≤ k < N``.
-        :param q_hat: carried flow states ``[B, n]`` (ignored where ``start``).
-        :param p_hat: carried costates ``[B, n]`` (ignored where ``start``).
-        :param start: ``[B]`` bool, episode starts (``p̂ ← P_φ(q)``).
-        :param mode: a control mode name (see ``NeuralPMP.CONTROL_MODES``).
-        :return: ``(u [B, m], q̂_{k+1} [B, n], p̂_{k+1} [B, n])``.
-        """
-        midpoint = mode.endswith("_midpoint")
-        source = mode[: -len("_midpoint")] if midpoint else mode
-        grid = torch.as_tensor(problem.time_grid, dtype=q_obs.dtype)
-        horizon = float(problem.horizon)
-        with torch.no_grad():
-            if bool(start.any()):
-                p0 = self.initial_costate(q_obs, deterministic, grid, solver)
-                p_hat = torch.where(start[:, None], p0, p_hat)
-                q_hat = torch.where(start[:, None], q_obs, q_hat)
-            if source == "open_loop":
-                q_a, p_a = q_hat, p_hat
-            elif source == "costate_feedback":
-                q_a, p_a = q_obs, p_hat
-            elif source == "adjoint_feedback":
-                q_a, p_a = q_obs, torch.where(start[:, None], p_hat, self.adjoint(q_obs))
-            elif source == "time_adjoint_feedback":
-                t_frac = grid[k] / horizon
-                p_t = self.time_adjoint(q_obs, t_frac)
-                q_a, p_a = q_obs, torch.where(start[:, None] & (k == 0)[:, None], p_hat, p_t)
-            else:  # pragma: no cover - validated by the algorithm
-                raise ValueError(f"unknown control mode {mode!r}")
-            h = self.acting_hamiltonian
-            kw = dict(solver or {})
-            # intervals may differ per row only through k; group rows by k
-            u = torch.empty(q_obs.shape[0], problem.control_dim, dtype=q_obs.dtype)
-            q_next = torch.empty_like(q_a)
-            p_next = torch.empty_like(p_a)
-            for kk in torch.unique(k).tolist():
-                rows = k == kk
-                t0, t1 = float(grid[kk]), float(grid[kk + 1])
-                times = torch.tensor([t0, 0.5 * (t0 + t1), t1], dtype=q_obs.dtype)
-                fl = hamiltonian_flow(h, q_a[rows], p_a[rows], times, create_graph=False, **kw)
-                if midpoint:
-                    u[rows] = problem.optimal_control(fl.q[:, 1], fl.p[:, 1]).to(q_obs.dtype)
-                else:
-                    u[rows] = problem.optimal_control(q_a[rows], p_a[rows]).to(q_obs.dtype)
-                q_next[rows] = fl.q[:, 2]
-                p_next[rows] = fl.p[:, 2]
-        return problem.clip_control(u), q_next, p_next
-
     def _predict(self, observation: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
         raise NotImplementedError(
-            "HamiltonianPolicy acts through NeuralPMP.predict (it needs the control problem "
-            "and the recurrent (k, q̂, p̂) state); call model.predict(obs, state, episode_start)."
+            "HamiltonianPolicy acts through NeuralPMP.predict (it needs the recurrent plan "
+            "state of its controller); call model.predict(obs, state, episode_start)."
         )

@@ -133,7 +133,14 @@ def test_short_training_approaches_riccati(r):
     gap = _gap(model, problem, q0)
     assert before > 1.0  # untrained: > 100 % above the optimum
     assert 0.0 <= gap < 0.03, gap
-    assert model.num_timesteps == 40 * 400 * 4 * 10
+    # counted (SPEC §8): every Euler point of every gradient step is a value + a Jacobian
+    # (1 + n + m = 3), and the validation rollouts every 10 iterations (50 states × 4 steps,
+    # plus their Euler-model losses, 3 per point) are counted too
+    per_eval = 50 * 4 * 1 + 50 * 4 * 3
+    assert model.num_timesteps == 40 * 400 * 4 * 10 * 3 + 4 * per_eval
+    counts = model.access_counts
+    assert counts["total"] == model.num_timesteps
+    assert counts["jacobians"] == 40 * 400 * 4 * 10 + 4 * 50 * 4
     assert len(model.training_history) == 40
 
 
@@ -299,12 +306,14 @@ def test_construction_forms_and_env_kwargs():
 
 def test_callbacks_logging_and_progress_bar(tmp_path):
     class Count(BaseCallback):
-        def _on_step(self):
-            return self.n_calls < 2  # stop after the second iteration
+        def _on_step(self):  # stop within the second iteration (SB3's schedule: one call
+            return self.num_timesteps < 1.5 * self.model.timesteps_per_iteration  # per step)
 
     model = _tiny(tensorboard_log=str(tmp_path / "tb"))
     model.learn(callback=Count(), progress_bar=True)
-    assert model.num_timesteps == 2 * model.timesteps_per_iteration
+    # stopped in iteration 2: both iterations' evaluations are credited, then the last eval
+    assert model._iterations == 2
+    assert model.num_timesteps == model.access_counts["total"]
     assert list((tmp_path / "tb").rglob("events.out.tfevents*"))
     model = _tiny()
     model.set_logger(configure(str(tmp_path / "csv"), ["csv"]))

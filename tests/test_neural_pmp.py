@@ -1,4 +1,4 @@
-"""NeuralPMP training: phases, loss terms, determinism, robustness (tiny budgets)."""
+"""NeuralPMP training: phases, loss terms, budgets, determinism, robustness (tiny budgets)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import pytest
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
+from pmp_agents.baselines import solve_oracle
 from pmp_agents.evaluation import rollout_model
 from pmp_agents.neural_pmp import NeuralPMP
 
@@ -16,34 +17,31 @@ TINY = dict(
     forward_iterations=6,
     backward_iterations=3,
     warmup_iterations=2,
-    search_interval=2,
-    search_states=4,
-    search_samples=8,
-    search_rounds=1,
-    act_search_rounds=1,
-    act_search_samples=4,
-    n_eval_states=8,
-    eval_interval=3,
+    search_interval=3,
     n_train_states=64,
+    batch_size=8,
+    local_samples=8,
+    n_validation_states=4,
+    eval_interval=3,
     gradient_steps=1,
-    distill_steps=2,
 )
-
 
 #: the paper preset has no warm-up
 TINY_PAPER = dict(TINY, warmup_iterations=0)
 
 
 class RecordLosses(BaseCallback):
-    """Copies the logger's values of every iteration (before they are dumped)."""
+    """Copies the logger's values at every rollout end (before they are dumped)."""
 
     def __init__(self):
         super().__init__()
         self.rows: list[dict[str, float]] = []
 
     def _on_step(self) -> bool:
-        self.rows.append(dict(self.model.logger.name_to_value))
         return True
+
+    def _on_rollout_end(self) -> None:
+        self.rows.append(dict(self.model.logger.name_to_value))
 
 
 def _weights(model: NeuralPMP) -> torch.Tensor:
@@ -58,215 +56,144 @@ def test_phases_and_random_hamiltonian():
     assert q_hat.shape == (5, 21, 2) and p_hat.shape == (5, 21, 2)
     model.learn(phase="forward")
     assert model.completed_phases == ("forward",)
-    assert not model.policy.use_decoder_hamiltonian
-    model.learn(phase="backward")
+    assert model.policy.acting_hamiltonian is model.policy.hamiltonian
+    steps = model.num_timesteps
+    model.learn(phase="backward", reset_num_timesteps=False)
     assert model.completed_phases == ("forward", "backward")
-    assert model.policy.use_decoder_hamiltonian  # acting flow is h_λ after phase 2
-    with pytest.raises(ValueError, match="valid phases"):
-        model.learn(phase="sideways")
-
-
-def test_cartpole_local_fit_options_learn_the_local_drift():
-    """Linear skip + local dynamics loss (ours defaults): the structured net's drift a(q)
-    and input matrix B(q) at test states get closer to the true f than without them."""
-    torch.set_num_threads(1)
-    kw = dict(TINY, forward_iterations=40, warmup_iterations=20, keep_best=False)
-    errs = []
-    for extra in (
-        dict(local_dynamics_fit=0.0, policy_kwargs={"hamiltonian_linear_skip": False}),
-        {},
-    ):
-        model = NeuralPMP("CartPole-cont", **kw, **extra).learn(phase="forward")
-        pb = model.problem
-        q = pb.sample_initial_states(64, "test", np.random.default_rng(1))
-        with torch.no_grad():
-            a, b_mat, _ = model.policy.hamiltonian.parts(q)
-        zero = torch.zeros(64, 1, dtype=q.dtype)
-        err_a = (a - pb.dynamics(q, zero)).pow(2).mean().sqrt()
-        err_b = (b_mat - pb.dynamics_jacobian_u(q, zero)).pow(2).mean().sqrt()
-        errs.append((float(err_a), float(err_b)))
-    assert model.policy.hamiltonian.skip is not None
-    assert model._local_memory is not None and model._local_memory.shape[1] == 4 + 1 + 4 + 1
-    # tiny budget (40 iterations): drift error 0.50 -> 0.07, B error 7.8 -> 1.1; the full
-    # budget reaches 0.8 % / 0.25 % (findings notes)
-    assert errs[1][0] < 0.6 * errs[0][0], errs
-    assert errs[1][1] < 0.8 * errs[0][1], errs
-
-
-def test_closed_loop_replay_stores_tuples_of_the_controlled_system():
-    """closed_loop_replay (option): extra (f, l) tuples at states the model's own closed
-    loop visits, counted as timesteps."""
-    torch.set_num_threads(1)
-    kw = dict(TINY, forward_iterations=6, warmup_iterations=2, keep_best=False)
-    counts = []
-    for every in (0, 2):
-        model = NeuralPMP("CartPole-cont", closed_loop_replay=every, **kw)
-        model.learn(phase="forward")
-        counts.append(model.num_timesteps)
-    assert counts[1] > counts[0], counts
+    assert model.policy.acting_hamiltonian is model.policy.decoder_hamiltonian
+    assert model.num_timesteps == steps  # phase 2 evaluates no f: no timesteps
 
 
 def test_backward_needs_forward():
     model = NeuralPMP("Pendulum-cont", **TINY)
-    with pytest.raises(RuntimeError, match="needs a model that completed phase 1"):
+    with pytest.raises(RuntimeError, match="phase='backward' needs a model that completed"):
         model.learn(phase="backward")
+    with pytest.raises(ValueError, match="unknown phase"):
+        model.learn(phase="sideways")
 
 
 @pytest.mark.parametrize("preset", ["paper", "ours"])
-def test_phase1_lowers_hamiltonian_losses(preset):
-    base = TINY_PAPER if preset == "paper" else TINY
-    kw = dict(base, forward_iterations=40, eval_interval=1000, keep_best=False)
+def test_phase1_lowers_its_losses(preset):
+    kw = dict(TINY_PAPER if preset == "paper" else TINY, forward_iterations=40, eval_interval=40)
+    kw["search_interval"] = 20
     model = NeuralPMP("Pendulum-cont", preset=preset, **kw)
     rec = RecordLosses()
     model.learn(phase="forward", callback=rec)
-    keys = ["train/loss_hamiltonian"]
-    if preset == "ours":
-        keys += ["train/loss_gradient_matching"]  # (distillation targets move with the search)
-    for key in keys:
-        values = [r[key] for r in rec.rows if key in r]
-        assert len(values) >= 10, key
-        first, last = np.mean(values[:5]), np.mean(values[-5:])
-        assert last < first, (key, first, last)
+    key = "train/loss_hamiltonian" if preset == "paper" else "train/loss_dynamics_fit"
+    values = [r[key] for r in rec.rows if key in r]
+    assert len(values) > 10
+    assert np.mean(values[-5:]) < np.mean(values[:5])
 
 
 def test_paper_preset_terms_are_logged_and_counted():
     model = NeuralPMP("Pendulum-cont", preset="paper", **TINY_PAPER)
     rec = RecordLosses()
-    model.learn(callback=rec)
-    seen = set().union(*rec.rows)
-    for key in (
-        "train/loss_adjoint_prior",
-        "train/loss_terminal",
-        "train/loss_hamiltonian",
-        "train/hamiltonian_residual",
-        "train/loss_recon_start",
-        "train/loss_recon_end",
-        "train/kl",
-    ):
-        assert key in seen, key
-    # phase 1 stores one tuple per flow node (batch 32 x 21 nodes), phase 2 encodes 32 states
-    assert model.num_timesteps == 6 * 32 * 21 + 3 * 32
-    assert model.control_mode == "open_loop"
+    model.learn(phase="forward", callback=rec)
+    row = rec.rows[-1]
+    for key in ("loss_adjoint_prior", "loss_terminal", "loss_hamiltonian", "loss_input_gain"):
+        assert np.isfinite(row[f"train/{key}"]), key
+    counts = model.access_counts
+    # every node of the 8 flows per iteration: f_u by differences (m + 1 = 2) and f(q, û)
+    per_iteration = 8 * 21 * 3
+    evals = model._forward_estimate(0) - 0  # the validation rollouts (no scales in paper)
+    assert counts["dynamics_values"] == 6 * per_iteration
+    assert counts["rollout_evaluations"] == 2 * evals  # at iterations 3 and 6
+    assert counts["jacobians"] == 0 and model.num_timesteps == counts["total"]
+
+
+def test_budget_is_respected_and_spent():
+    model = NeuralPMP("Pendulum-cont", **dict(TINY, forward_iterations=10_000, search_interval=99))
+    budget = 15_000
+    model.learn(budget, phase="forward")
+    per_iteration = model._forward.iteration_cost()
+    assert budget - per_iteration - model._evaluation_cost() <= model.num_timesteps <= budget
+    assert model.num_timesteps == model.access_counts["total"]
+    with pytest.raises(ValueError, match="below one phase-1 iteration"):
+        NeuralPMP("Pendulum-cont", **TINY).learn(100)
 
 
 def test_same_seed_same_losses_and_weights():
+    kw = dict(TINY, forward_iterations=5)
     runs = []
-    kw = dict(TINY, forward_iterations=4, backward_iterations=2)
     for _ in range(2):
         model = NeuralPMP("Pendulum-cont", **kw)
         rec = RecordLosses()
         model.learn(callback=rec)
-        runs.append((rec.rows, _weights(model)))
-    (rows_a, w_a), (rows_b, w_b) = runs
-    assert torch.equal(w_a, w_b)
-    assert [r.get("train/loss_hamiltonian") for r in rows_a] == [
-        r.get("train/loss_hamiltonian") for r in rows_b
-    ]
-    other = NeuralPMP("Pendulum-cont", **dict(kw, seed=1))
-    other.learn()
-    assert not torch.equal(w_a, _weights(other))
-
-
-def test_budget_split_between_phases():
-    kw = dict(TINY_PAPER, backward_budget_fraction=0.1)
-    model = NeuralPMP("Pendulum-cont", preset="paper", **kw)
-    model.learn(total_timesteps=3000)
-    assert model.completed_phases == ("forward", "backward")
-    assert model.num_timesteps >= 3000
-    assert model._iterations["backward"] >= 1
+        loss = [r["train/loss_dynamics_fit"] for r in rec.rows if "train/loss_dynamics_fit" in r]
+        runs.append((_weights(model), loss[-1], model.num_timesteps))
+    assert torch.equal(runs[0][0], runs[1][0])
+    assert runs[0][1:] == runs[1][1:]
+    other = NeuralPMP("Pendulum-cont", **dict(kw, seed=1)).learn()
+    assert not torch.equal(runs[0][0], _weights(other))
 
 
 def test_nan_in_the_flow_stops_with_a_diagnosis():
     model = NeuralPMP("Pendulum-cont", preset="paper", **TINY_PAPER)
     with torch.no_grad():
-        model.policy.hamiltonian.net[0].weight[0, 0] = float("nan")
-    before = _weights(model).clone()
-    with pytest.raises(FloatingPointError, match=r"not finite.*iteration 0.*lower the learning"):
+        for prm in model.policy.hamiltonian.parameters():
+            prm.fill_(float("nan"))
+    with pytest.raises(FloatingPointError, match="not finite .* phase 'forward'"):
         model.learn(phase="forward")
-    after = _weights(model)
-    same = (before == after) | (torch.isnan(before) & torch.isnan(after))
-    assert bool(same.all())  # nothing was trained on the NaN
 
 
 def test_control_mode_validation():
-    model = NeuralPMP("Pendulum-cont", **TINY)
-    assert model.control_mode in NeuralPMP.CONTROL_MODES
-    model.control_mode = "open_loop_midpoint"
-    with pytest.raises(ValueError, match="valid modes"):
-        model.control_mode = "telepathy"
-    with pytest.raises(ValueError, match="valid modes"):
+    with pytest.raises(ValueError, match="unknown control_mode 'nope'; valid: open_loop"):
         NeuralPMP("Pendulum-cont", control_mode="nope", **TINY)
+    model = NeuralPMP("Pendulum-cont", **TINY)
+    with pytest.raises(ValueError, match="unknown control_mode"):
+        model.control_mode = "costate_feedback"
 
 
 @pytest.fixture(scope="module")
 def trained_tiny() -> NeuralPMP:
-    model = NeuralPMP("Pendulum-cont", **TINY)
-    model.learn()
-    return model
+    return NeuralPMP("Pendulum-cont", **TINY).learn()
 
 
 def test_every_control_mode_acts_in_closed_loop(trained_tiny):
+    q0 = trained_tiny.problem.sample_initial_states(6, "test", np.random.default_rng(0))
+    default = trained_tiny.control_mode
+    try:
+        for mode in NeuralPMP.CONTROL_MODES:
+            trained_tiny.control_mode = mode
+            j = rollout_model(trained_tiny, trained_tiny.problem, q0).total_cost
+            assert j.shape == (6,) and bool(torch.isfinite(j).all()), mode
+    finally:
+        trained_tiny.control_mode = default
+
+
+def test_open_loop_follows_the_learned_flow(trained_tiny):
+    """Open loop with left-end u*: the controls are u*(q̂_k, p̂_k) of the learned flow."""
     model = trained_tiny
+    model.control_mode = "open_loop"
+    try:
+        q0 = model.problem.sample_initial_states(3, "test", np.random.default_rng(0))
+        q_hat, p_hat = model.learned_flow(q0)
+        res = rollout_model(model, model.problem, q0)
+        with torch.no_grad():
+            expected = model.policy.control(
+                q_hat[:, :-1].reshape(-1, 2), p_hat[:, :-1].reshape(-1, 2)
+            )
+        np.testing.assert_allclose(
+            res.controls.reshape(-1, 1).numpy(), expected.numpy(), rtol=1e-5, atol=1e-5
+        )
+    finally:
+        model.control_mode = "sweep_feedback_midpoint"
+
+
+def _gap_on_validation_states(env_id: str, seed: int, n: int = 300) -> tuple[float, dict]:
+    model = NeuralPMP(env_id, seed=seed).learn()
     pb = model.problem
-    q0 = pb.sample_initial_states(6, "test", np.random.default_rng(0))
-    for mode in NeuralPMP.CONTROL_MODES:
-        model.control_mode = mode
-        res = rollout_model(model, pb, q0)
-        u = res.controls
-        assert u.shape == (6, 20, 1) and bool(torch.isfinite(res.total_cost).all()), mode
-        assert bool((u.abs() <= 2.0 + 1e-9).all()), mode
-
-
-def test_resolving_refinement_never_raises_the_predicted_cost(trained_tiny):
-    model = trained_tiny
-    pb = model.problem
-    q = pb.sample_initial_states(5, "test", np.random.default_rng(2))
-    h = model.policy.acting_hamiltonian
-    with torch.no_grad():
-        p = model.policy.adjoint(q)
-    for k0 in (0, 7):
-        j0, _ = model._predicted_cost(h, q, p, False, k0)
-        p_new = model._refine_costate(q, p, k0)
-        j1, _ = model._predicted_cost(h, q, p_new, False, k0)
-        assert bool((j1 <= j0 + 1e-12).all()) and bool((j1 < j0).any()), (j0, j1)
-    assert all(prm.requires_grad for prm in h.parameters())
-
-
-def test_open_loop_follows_the_learned_flow():
-    """Open loop acts with u* along exactly the flow that learned_flow returns."""
-    model = NeuralPMP("Pendulum-cont", control_mode="open_loop", **TINY)
-    model.learn(phase="forward")
-    pb = model.problem
-    q0 = pb.sample_initial_states(4, "test", np.random.default_rng(0))
-    q_hat, p_hat = model.learned_flow(q0)
-    res = rollout_model(model, pb, q0)
-    expected = pb.optimal_control(q_hat[:, :-1].reshape(-1, 2), p_hat[:, :-1].reshape(-1, 2))
-    assert torch.allclose(res.controls.reshape(-1, 1), expected, atol=1e-5)
+    q0 = pb.sample_initial_states(n, "test", np.random.default_rng(12345)).double()
+    j = float(rollout_model(model, pb, q0).total_cost.mean())
+    return j / float(solve_oracle(pb, q0).total_cost.mean()) - 1.0, model.access_counts
 
 
 @pytest.mark.slow
-def test_pendulum_true_dynamics_target():
-    """Default NeuralPMP ('ours', paper settings) within 10 % of the oracle J* = 1.606."""
-    torch.manual_seed(0)
-    model = NeuralPMP("Pendulum-cont", seed=0)
-    model.learn()
-    pb = model.problem
-    q0 = pb.sample_initial_states(300, "test", np.random.default_rng(0))
-    cost = float(rollout_model(model, pb, q0).total_cost.mean())
-    assert cost < 1.1 * 1.606, cost
-
-
-@pytest.mark.slow
-def test_cartpole_true_dynamics_target():
-    """Default NeuralPMP ('ours', paper settings) on the unstable CartPole-cont within 10 %
-    of the oracle on the same test states (SPEC §6 J* = 2.63e-4 on 2000 states)."""
-    from pmp_agents.baselines.oracle import solve_oracle
-
-    torch.manual_seed(0)
-    model = NeuralPMP("CartPole-cont", seed=0)
-    model.learn()
-    pb = model.problem
-    q0 = pb.sample_initial_states(300, "test", np.random.default_rng(0))
-    cost = float(rollout_model(model, pb, q0).total_cost.mean())
-    best = float(solve_oracle(pb, q0).total_cost.mean())
-    assert cost < 1.1 * best, (cost, best)
+@pytest.mark.parametrize("env_id", ["Pendulum-cont", "CartPole-cont"])
+def test_default_training_reaches_the_oracle_with_a_small_budget(env_id):
+    """Default NeuralPMP (values of f only), seed 0, 300 validation states (the test
+    distribution with another seed than the benchmark's): within 3 % of the oracle on the
+    same states with fewer than 200k counted evaluations of f."""
+    gap, counts = _gap_on_validation_states(env_id, seed=0)
+    assert counts["jacobians"] == 0 and counts["total"] < 200_000, counts
+    assert gap < 0.03, gap

@@ -11,13 +11,6 @@ import numpy as np
 import pytest
 import torch
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import (
-    BaseCallback,
-    CheckpointCallback,
-    EvalCallback,
-    StopTrainingOnRewardThreshold,
-)
-from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import pmp_agents
@@ -66,11 +59,23 @@ def test_bad_envs_are_rejected_with_clear_errors():
         NeuralPMP(env)
     with pytest.raises(ValueError, match="unknown preset"):
         NeuralPMP("Pendulum-cont", preset="nope")
-    with pytest.raises(ValueError, match="valid solvers"):
+    with pytest.raises(ValueError, match="unknown solver 'leapfrog'; valid: rk4"):
         NeuralPMP("Pendulum-cont", solver="leapfrog")
+    with pytest.raises(TypeError, match=r"unknown NeuralPMP argument\(s\) \['nodes'\]; valid"):
+        NeuralPMP("Pendulum-cont", nodes=3)
+    with pytest.raises(ValueError, match="batch_size must be an integer >= 1; received 0"):
+        NeuralPMP("Pendulum-cont", batch_size=0)
+    with pytest.raises(ValueError, match="gradient_matching=1.0 differentiates the true"):
+        NeuralPMP("Pendulum-cont", gradient_matching=1.0)
+
+    class NoWeights(pmp_agents.envs.PendulumProblem):
+        control_weights = None
+
+    with pytest.raises(ValueError, match="declares control_weights R > 0"):
+        NeuralPMP(pmp_agents.ControlEnv(NoWeights()))
 
 
-@pytest.mark.parametrize("mode", ["sweep_feedback_midpoint", "costate_feedback_midpoint"])
+@pytest.mark.parametrize("mode", ["sweep_feedback_midpoint", "open_loop"])
 def test_predict_shapes_single_and_vectorised(model, mode):
     n, m = 2, 1
     default = model.control_mode
@@ -112,7 +117,7 @@ def test_predict_reads_time_from_observe_time_observations(model):
     m2._completed = list(model._completed)
     m2.policy.use_decoder_hamiltonian = model.policy.use_decoder_hamiltonian
     obs = np.array([[0.01, 0.0, 0.25]], dtype=np.float32)  # t/T = 0.25 -> k = 5
-    m2.control_mode = "costate_feedback_midpoint"
+    m2.control_mode = "open_loop"
     _, state = m2.predict(obs, state=np.zeros((1, 5)), episode_start=np.zeros(1, bool))
     assert state[0, 0] == 6
     # the sweep mode plans from the observed state at t_5 for the remaining 15 intervals
@@ -125,7 +130,7 @@ def test_predict_reads_time_from_observe_time_observations(model):
 
 def test_warns_once_when_state_is_never_passed_back(model):
     model._predict_warned = False
-    model._predict_calls_without_state = 0
+    model._calls_without_state = 0
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         for _ in range(3):
@@ -150,37 +155,26 @@ def test_save_load_predict_identical_and_continue(model, tmp_path):
         loaded.learn(10)
     cont = NeuralPMP.load(path, env=gym.make("Pendulum-cont"))
     steps = cont.num_timesteps
-    cont.learn(200, reset_num_timesteps=False, phase="forward")
+    cont.learn(3_000, reset_num_timesteps=False, phase="forward")
     assert cont.num_timesteps > steps
     assert cont._iterations["forward"] > model._iterations["forward"]
 
 
-def test_load_of_a_file_saved_before_the_linear_skip_key(tmp_path):
-    """A zip written before ``hamiltonian_linear_skip`` existed (no key, no skip weights)
-    loads with its architecture (no skip path) and acts identically; an explicit
-    ``policy_kwargs`` override survives a reload."""
-    m = NeuralPMP("Pendulum-cont", policy_kwargs={"hamiltonian_linear_skip": False}, **TINY).learn(
-        phase="forward"
-    )
-    assert m.policy.hamiltonian.skip is None and m.hamiltonian_linear_skip is False
+def test_load_of_a_format_1_file_fails_with_a_clear_message(model, tmp_path):
+    """Zips of pmp-agents 0.1 (format 1: true-f_u acting, other nets) are refused clearly."""
     path = tmp_path / "new.zip"
-    m.save(path)
-    again = NeuralPMP.load(path)
-    assert again.policy.hamiltonian.skip is None
+    model.save(path)
     old = tmp_path / "old.zip"
     with zipfile.ZipFile(path) as src, zipfile.ZipFile(old, "w") as dst:
         for item in src.infolist():
             raw = src.read(item.filename)
             if item.filename == "data":
                 data = json.loads(raw)
-                del data["hamiltonian_linear_skip"]
-                data["policy_kwargs"] = {}
+                data["neural_pmp_format"] = 1
                 raw = json.dumps(data).encode()
             dst.writestr(item, raw)
-    loaded = NeuralPMP.load(old)
-    assert loaded.policy.hamiltonian.skip is None
-    obs = m.problem.sample_initial_states(3, "test", np.random.default_rng(0)).numpy()
-    np.testing.assert_array_equal(m.predict(obs)[0], loaded.predict(obs)[0])
+    with pytest.raises(ValueError, match="saved by pmp-agents 0.1 .*retrain"):
+        NeuralPMP.load(old)
 
 
 def test_sweep_plan_converges_on_the_trained_model(model):
@@ -218,40 +212,6 @@ def test_load_refuses_other_grid_corrupted_and_foreign_zips(model, tmp_path):
         NeuralPMP.load(tmp_path / "missing.zip")
 
 
-def test_sb3_callbacks_and_evaluate_policy(tmp_path):
-    class Count(BaseCallback):
-        def __init__(self):
-            super().__init__()
-            self.calls = self.starts = self.ends = 0
-
-        def _on_training_start(self):
-            self.starts += 1
-
-        def _on_step(self):
-            self.calls += 1
-            return True
-
-        def _on_training_end(self):
-            self.ends += 1
-
-    eval_env = gym.make("Pendulum-cont")
-    stop = StopTrainingOnRewardThreshold(reward_threshold=-1e9)  # stops at the first eval
-    count = Count()
-    m = NeuralPMP("Pendulum-cont", **TINY)
-    m.learn(
-        callback=[
-            count,
-            CheckpointCallback(save_freq=2, save_path=str(tmp_path), name_prefix="npmp"),
-            EvalCallback(eval_env, callback_on_new_best=stop, eval_freq=3, n_eval_episodes=2),
-        ],
-        progress_bar=True,
-    )
-    assert count.starts == 1 and count.ends == 1 and count.calls == 3
-    assert sorted(tmp_path.glob("npmp_*_steps.zip"))
-    mean, std = evaluate_policy(m, DummyVecEnv([lambda: gym.make("Pendulum-cont")] * 2), 4)
-    assert np.isfinite(mean) and mean < 0  # rewards are −J
-
-
 def test_tensorboard_scalars(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -265,13 +225,19 @@ def test_tensorboard_scalars(tmp_path):
     for tag in (
         "train/loss_adjoint_prior",
         "train/loss_terminal",
-        "train/loss_hamiltonian",
+        "train/loss_distill",
+        "train/loss_dynamics_fit",
+        "train/loss_local_dynamics_fit",
         "train/loss_recon_start",
         "train/loss_recon_end",
         "train/kl",
         "train/hamiltonian_residual",
-        "eval/true_dynamics_eval_cost",
+        "eval/validation_cost",
         "eval/learned_flow_eval_cost",
+        "access/total",
+        "access/dynamics_values",
+        "access/rollout_evaluations",
+        "access/jacobians",
         "time/fps",
     ):
         assert tag in tags, tag

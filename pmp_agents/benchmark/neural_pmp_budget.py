@@ -1,0 +1,154 @@
+"""NeuralPMP's true-dynamics gap to the oracle against its counted budget, over seeds.
+
+Protocol (SPEC §8): every evaluation of ``f`` that ``learn`` makes is counted
+(``model.access_counts``); the budget is ``learn(total_timesteps=B)`` (``default``: the
+preset's ``learn(None)``). Each trained model is evaluated in the true dynamics on
+
+* **validation** states: the test distribution drawn with ``--val-seed`` (12345), the states
+  the defaults were chosen on, and
+* **test** states: the benchmark's own (``--test-seed`` 0, 2000 states), reported only,
+
+each against the oracle solved on the same states. Prints one JSON line per run and a
+summary table (mean gap over seeds and the worst seed); ``--out`` writes the JSON,
+``--docs`` a markdown page.
+
+Run: ``python -m pmp_agents.benchmark.neural_pmp_budget --envs Pendulum-cont CartPole-cont
+--seeds 0 1 2 3 4 --budgets default 25000 50000 100000 200000``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pmp_agents.envs import get_problem
+
+__all__ = ["main", "run"]
+
+
+def _budget(text: str) -> int | None:
+    return None if text == "default" else int(text)
+
+
+def _oracle(problem, q0: torch.Tensor) -> torch.Tensor:
+    from pmp_agents.baselines import solve_oracle
+
+    return solve_oracle(problem, q0).total_cost
+
+
+def run(
+    env_id: str,
+    seeds: Sequence[int],
+    budgets: Sequence[int | None],
+    n_val: int,
+    n_test: int,
+    val_seed: int,
+    test_seed: int,
+    overrides: dict[str, Any],
+) -> list[dict[str, Any]]:
+    """Train and evaluate every (budget, seed); return one record per run."""
+    from pmp_agents import NeuralPMP
+    from pmp_agents.evaluation import rollout_model
+
+    problem = get_problem(env_id)
+    sets = {
+        "val": problem.sample_initial_states(n_val, "test", np.random.default_rng(val_seed)),
+        "test": problem.sample_initial_states(n_test, "test", np.random.default_rng(test_seed)),
+    }
+    sets = {k: v.double() for k, v in sets.items()}
+    oracle = {k: float(_oracle(problem, q0).mean()) for k, q0 in sets.items()}
+    records = []
+    for budget in budgets:
+        for seed in seeds:
+            tic = time.perf_counter()
+            model = NeuralPMP(env_id, seed=seed, **overrides).learn(budget)
+            train_s = time.perf_counter() - tic
+            rec: dict[str, Any] = {
+                "env": env_id, "budget": budget or "default", "seed": seed,
+                "train_s": round(train_s, 1), "counts": model.access_counts,
+                "overrides": overrides,
+            }  # fmt: skip
+            for name, q0 in sets.items():
+                j = float(rollout_model(model, problem, q0).total_cost.mean())
+                rec[f"J_{name}"], rec[f"oracle_{name}"] = j, oracle[name]
+                rec[f"gap_{name}"] = j / oracle[name] - 1.0
+            print(json.dumps(rec), flush=True)
+            records.append(rec)
+    return records
+
+
+def summary(records: list[dict[str, Any]]) -> str:
+    """Markdown table: per env and budget, counted evaluations, mean and worst gap."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in records:
+        groups.setdefault((r["env"], str(r["budget"])), []).append(r)
+    lines = [
+        "| env | budget | counted evaluations (mean) | seeds | validation gap: mean / worst |"
+        " test gap: mean / worst | train s (mean) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (env, budget), rs in groups.items():
+        evals = np.mean([r["counts"]["total"] for r in rs])
+        val = [100 * r["gap_val"] for r in rs]
+        test = [100 * r["gap_test"] for r in rs]
+        lines.append(
+            f"| {env} | {budget} | {evals:,.0f} | {len(rs)} | {np.mean(val):+.2f} % / "
+            f"{max(val):+.2f} % | {np.mean(test):+.2f} % / {max(test):+.2f} % | "
+            f"{np.mean([r['train_s'] for r in rs]):.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m pmp_agents.benchmark.neural_pmp_budget",
+        description="NeuralPMP gap to the oracle vs counted evaluations of f, over seeds "
+        "(validation states for choices, test states reported).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--envs", nargs="+", default=["Pendulum-cont", "CartPole-cont"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument(
+        "--budgets", nargs="+", default=["default"], help="'default' or counted evaluations"
+    )
+    parser.add_argument("--n-val", type=int, default=500, help="validation states")
+    parser.add_argument("--n-test", type=int, default=2000, help="test states")
+    parser.add_argument("--val-seed", type=int, default=12345)
+    parser.add_argument("--test-seed", type=int, default=0)
+    parser.add_argument("--set", nargs="*", default=[], help="NeuralPMP overrides KEY=JSON")
+    parser.add_argument("--out", type=Path, default=None, help="JSON lines output")
+    parser.add_argument("--docs", type=Path, default=None, help="markdown summary output")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    args = build_parser().parse_args(argv)
+    torch.set_num_threads(1)
+    overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    budgets = [_budget(b) for b in args.budgets]
+    records = []
+    for env_id in args.envs:
+        records += run(
+            env_id, args.seeds, budgets, args.n_val, args.n_test, args.val_seed,
+            args.test_seed, overrides,
+        )  # fmt: skip
+        if args.out is not None:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text("\n".join(json.dumps(r) for r in records) + "\n")
+    table = summary(records)
+    print(table)
+    if args.docs is not None:
+        args.docs.parent.mkdir(parents=True, exist_ok=True)
+        args.docs.write_text(table + "\n")
+    return records
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,236 @@
+"""Typed, validated configuration of :class:`~pmp_agents.NeuralPMP` and its two presets.
+
+``NeuralPMP(env, preset="ours", **overrides)`` starts from :data:`PRESETS` ``[preset]`` and
+replaces the fields named in ``overrides``; :meth:`NeuralPMPConfig.validate` checks every
+field in one place, and its errors name the field, the value received and what is valid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["CONTROL_MODES", "PRESETS", "NeuralPMPConfig", "make_config"]
+
+#: acting rules: the paper's open loop along the learned flow, and ours (the learned
+#: extremal planned by a Newton/Riccati sweep plus neighbouring-extremal feedback); each
+#: with ``u*`` at the left end of the control interval or at its midpoint
+CONTROL_MODES = ("open_loop", "open_loop_midpoint", "sweep_feedback", "sweep_feedback_midpoint")
+_LOSS_TYPES = ("mse", "smooth_l1")
+_STRUCTURES = ("auto", "mlp", "control_affine")
+_ACCESS = ("values", "jacobians")
+_SOLVERS = ("rk4", "odeint", "odeint_adjoint")
+
+
+@dataclass(frozen=True)
+class NeuralPMPConfig:
+    """Every knob of NeuralPMP (see :class:`~pmp_agents.NeuralPMP` for the method).
+
+    Model and access:
+
+    :param access: what ``learn`` takes from the true system (SPEC §8): ``"values"``
+        (values of ``f`` at chosen points and rollouts, counted) or ``"jacobians"`` (also
+        ``f_q``, ``f_u``; needed by ``gradient_matching``; rows are labelled white-box).
+    :param hamiltonian_structure: ``"mlp"`` (the paper's ``h_θ``), ``"control_affine"``
+        (``h = p·a(q) + l₀(q) + min_u(B(q)ᵀp·u + R u²)``) or ``"auto"`` (control-affine
+        when the problem declares ``control_weights``).
+    :param normalize: input/output scales from data (ours) instead of unit scales (paper).
+
+    Phase 1, ``Forward(T)``:
+
+    :param loss_type: ``"mse"`` or ``"smooth_l1"`` (β = 1, the paper's reference code).
+    :param alpha1: weight of ``‖P_φ(q0) − ∇g(q0)‖²`` (paper 0.1).
+    :param alpha2: weight of the terminal condition ``‖p_T − ∇g(q_T)‖²`` (paper 1).
+    :param beta1: weight of Hamiltonian matching ``‖h_θ − (p·f + l)‖²`` (paper 10).
+    :param gradient_matching: weight of ``‖∇h_θ − (∂H/∂q, f)‖²`` (needs
+        ``access="jacobians"``; 0 by default).
+    :param dynamics_fit: weight of the structured net's tuple fit ``a + B u = f(q, u)``,
+        ``l₀ + R u² = l(q, u)`` on the replay and the local memory (values of ``f``).
+    :param n_train_states: fixed pool of train states (paper 640).
+    :param batch_size: ``q0`` per iteration (paper 32); also the pool states per cost search.
+    :param hamiltonian_batch_size: replay tuples per ``h_θ`` step.
+    :param gradient_steps: ``h_θ`` steps per iteration.
+    :param buffer_size: replay capacity (FIFO; not saved).
+    :param hamiltonian_learning_rate: Adam rate of ``h_θ`` (None: ``learning_rate``).
+    :param joint: train ``h_θ`` and ``P_φ`` on the sum of the phase-1 terms (the paper's
+        L(θ, φ)); default: β1 trains ``h_θ``, α1/α2 train ``P_φ``.
+    :param cost_search: choose costates by the cost predicted along the model's own flow
+        (cross-entropy multi-start shooting, distilled into ``P_φ``; ours).
+    :param search_interval: iterations between cost searches.
+    :param exploration_noise: costate noise (in ``p`` scales) of the data flows.
+    :param nodes_per_flow: nodes of each data flow whose tuples are queried (0: every node,
+        the paper; ours samples a few per flow, which is what makes it sample-efficient).
+    :param local_samples: states per iteration, around the train states (5× their spread),
+        queried at a uniform random control and at the box centre (0: off).
+    :param local_dynamics_fit: weight of the tuple fit on those local samples.
+    :param keep_best: keep the phase-1 checkpoint with the lowest true-dynamics J on the
+        validation states (their rollouts are counted).
+    :param n_validation_states: validation states (test distribution, the learner's own seed).
+    :param eval_interval: iterations between validation evaluations.
+    :param forward_iterations: phase-1 iterations of ``learn(None)``.
+    :param warmup_iterations: first phase-1 iterations that fit ``h_θ`` only.
+
+    Phase 2, ``Backward(T)`` (the Hamiltonian VAE):
+
+    :param beta2: weight of the KL term (paper 1).
+    :param backward_iterations: phase-2 iterations (phase 2 trains on the model's own
+        flows and evaluates no ``f``, so they do not depend on ``total_timesteps``).
+    :param train_decoder_hamiltonian: train ``h_λ`` (paper); False keeps ``h_λ = h_θ``.
+
+    Acting and flows:
+
+    :param control_mode: one of :data:`CONTROL_MODES`.
+    :param act_sweep_substeps: midpoint nodes per interval of the acting sweep (None: the
+        env's RK4 substeps).
+    :param act_sweep_iterations: Newton iterations of the acting sweep.
+    :param solver: ``"rk4"``, ``"odeint"`` or ``"odeint_adjoint"`` for training flows.
+    :param solver_method: torchdiffeq method of the ``odeint`` solvers.
+    :param substeps: RK4 steps per control interval of training flows.
+    """
+
+    access: str = "values"
+    hamiltonian_structure: str = "auto"
+    normalize: bool = True
+    loss_type: str = "mse"
+    alpha1: float = 0.0
+    alpha2: float = 0.0
+    beta1: float = 0.0
+    gradient_matching: float = 0.0
+    dynamics_fit: float = 1.0
+    n_train_states: int = 640
+    batch_size: int = 32
+    hamiltonian_batch_size: int = 256
+    gradient_steps: int = 4
+    buffer_size: int = 20_000
+    hamiltonian_learning_rate: float | None = 3e-3
+    joint: bool = False
+    cost_search: bool = True
+    search_interval: int = 25
+    exploration_noise: float = 0.3
+    nodes_per_flow: int = 2
+    local_samples: int = 32
+    local_dynamics_fit: float = 1000.0
+    keep_best: bool = True
+    n_validation_states: int = 32
+    eval_interval: int = 100
+    forward_iterations: int = 400
+    warmup_iterations: int = 100
+    beta2: float = 1.0
+    backward_iterations: int = 150
+    train_decoder_hamiltonian: bool = False
+    control_mode: str = "sweep_feedback_midpoint"
+    act_sweep_substeps: int | None = None
+    act_sweep_iterations: int = 12
+    solver: str = "rk4"
+    solver_method: str | None = None
+    substeps: int = 1
+
+    def replace(self, **changes: Any) -> NeuralPMPConfig:
+        """A copy with ``changes`` (unknown names raise, listing the valid ones)."""
+        valid = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - valid)
+        if unknown:
+            raise TypeError(
+                f"unknown NeuralPMP argument(s) {unknown}; valid configuration fields: "
+                f"{', '.join(sorted(valid))}."
+            )
+        return dataclasses.replace(self, **changes).validate()
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def validate(self) -> NeuralPMPConfig:
+        """Check every field; return ``self`` (errors name the field and the valid values)."""
+        choices = {
+            "access": _ACCESS,
+            "hamiltonian_structure": _STRUCTURES,
+            "loss_type": _LOSS_TYPES,
+            "control_mode": CONTROL_MODES,
+            "solver": _SOLVERS,
+        }
+        for name, valid in choices.items():
+            value = getattr(self, name)
+            if value not in valid:
+                raise ValueError(f"unknown {name} {value!r}; valid: {', '.join(valid)}.")
+        for name in (
+            "alpha1", "alpha2", "beta1", "beta2", "gradient_matching", "dynamics_fit",
+            "local_dynamics_fit",
+        ):  # fmt: skip
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (
+                isinstance(value, (int, float)) and math.isfinite(value) and value >= 0
+            ):
+                raise ValueError(f"{name} must be a finite weight >= 0; received {value!r}.")
+        positive = (
+            "n_train_states", "batch_size", "hamiltonian_batch_size", "gradient_steps",
+            "buffer_size", "search_interval", "n_validation_states", "eval_interval",
+            "substeps", "act_sweep_iterations",
+        )  # fmt: skip
+        non_negative = (
+            "nodes_per_flow", "local_samples", "forward_iterations", "warmup_iterations",
+            "backward_iterations",
+        )  # fmt: skip
+        for names, low in ((positive, 1), (non_negative, 0)):
+            for name in names:
+                value = getattr(self, name)
+                if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                    raise ValueError(f"{name} must be an integer >= {low}; received {value!r}.")
+        if self.act_sweep_substeps is not None and (
+            not isinstance(self.act_sweep_substeps, int) or self.act_sweep_substeps < 1
+        ):
+            raise ValueError(
+                "act_sweep_substeps must be a positive integer or None; received "
+                f"{self.act_sweep_substeps!r}."
+            )
+        if not (math.isfinite(self.exploration_noise) and self.exploration_noise >= 0):
+            raise ValueError(
+                f"exploration_noise must be >= 0; received {self.exploration_noise!r}."
+            )
+        lr = self.hamiltonian_learning_rate
+        if lr is not None and not (math.isfinite(lr) and lr > 0):
+            raise ValueError(f"hamiltonian_learning_rate must be > 0 or None; received {lr!r}.")
+        if self.gradient_matching > 0 and self.access != "jacobians":
+            raise ValueError(
+                f"gradient_matching={self.gradient_matching} differentiates the true dynamics "
+                f"(∂H/∂q needs f_q), which access={self.access!r} does not allow. To fix, pass "
+                "access='jacobians' (a white-box row) or gradient_matching=0."
+            )
+        return self
+
+
+#: the paper's method as specified (SPEC §3; the faithful ablation row) and ours (default)
+PRESETS: dict[str, NeuralPMPConfig] = {
+    "paper": NeuralPMPConfig(
+        hamiltonian_structure="mlp",
+        normalize=False,
+        loss_type="smooth_l1",
+        alpha1=0.1,
+        alpha2=1.0,
+        beta1=10.0,
+        dynamics_fit=0.0,
+        hamiltonian_batch_size=32,
+        gradient_steps=1,
+        hamiltonian_learning_rate=None,
+        cost_search=False,
+        exploration_noise=0.0,
+        nodes_per_flow=0,
+        local_samples=0,
+        local_dynamics_fit=0.0,
+        keep_best=False,
+        forward_iterations=600,
+        warmup_iterations=0,
+        backward_iterations=300,
+        train_decoder_hamiltonian=True,
+        control_mode="open_loop",
+    ),
+    "ours": NeuralPMPConfig(),
+}
+
+
+def make_config(preset: str, overrides: dict[str, Any]) -> NeuralPMPConfig:
+    """``PRESETS[preset]`` with the fields in ``overrides`` replaced (validated)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}.")
+    return PRESETS[preset].replace(**overrides)

@@ -1,0 +1,199 @@
+"""Acting rules of NeuralPMP: one class per rule, one interface, each owning its rows of
+SB3's recurrent ``state``.
+
+* :class:`OpenLoop` (the paper): flow ``(q0, p0 = P_φ(q0))`` under the acting Hamiltonian and
+  apply ``u*(q̂_t, p̂_t)``; state rows ``(k, q̂_k, p̂_k)``.
+* :class:`SweepFeedback` (ours): at the episode start solve the PMP boundary-value problem
+  of the learned ``h`` (Newton + Riccati sweep, :mod:`pmp_agents.sweep`) and every interval
+  apply the neighbouring-extremal costate ``p = p̂_k + S_k (q − q̂_k)`` at the observed
+  state; state rows ``(k, then q̂_j, p̂_j, S_j for every j < N)``.
+
+Both take ``u*`` at the left end of the interval or (``midpoint=True``) half an interval
+along the learned flow. Interface: ``width`` (state columns after ``k``),
+``start(q0, k0, deterministic) -> rows [B, width]`` (the plan from ``t_{k0}``) and
+``act(rows, k, q) -> u [B, m]``. Acting uses the learned model and the declared terminal
+cost ``g`` only: never ``f``, ``f_u``, the true ``u*`` or the running cost (SPEC §8); the
+running cost along a learned flow is the model's own, ``l̂ = h − p·∂h/∂p`` (the envelope
+theorem: exact for the true ``h``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+
+from pmp_agents.flows import hamiltonian_flow
+from pmp_agents.sweep import solve_extremal
+
+__all__ = ["CONTROLLERS", "OpenLoop", "SweepFeedback", "make_controller", "model_running_cost"]
+
+
+def model_running_cost(h, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """The learned model's running cost along its flow, ``l̂ = h − p·∂h/∂p`` ``[B]``."""
+    _, h_p = h.gradients(q, p)
+    return h(q, p) - (p * h_p).sum(-1)
+
+
+class _Controller:
+    """Shared parts: the grid, the model's control and one interval of the learned flow."""
+
+    def __init__(
+        self,
+        policy,
+        grid: torch.Tensor,
+        terminal_cost: Callable[[torch.Tensor], torch.Tensor],
+        midpoint: bool,
+        flow_kwargs: dict,
+    ) -> None:
+        self.policy, self.grid, self.terminal_cost = policy, grid, terminal_cost
+        self.midpoint = bool(midpoint)
+        self.flow_kwargs = dict(flow_kwargs, substeps=1)
+        self.n = policy.state_dim
+        self.num_steps = grid.numel() - 1
+
+    def _interval(self, q, p, k: torch.Tensor):
+        """``(u [B, m], q̂_{k+1}, p̂_{k+1})``: ``u*`` at the left end or the midpoint of the
+        flow of ``(q, p)`` over ``[t_k, t_{k+1}]``."""
+        pol = self.policy
+        h = pol.acting_hamiltonian
+        u = torch.empty(q.shape[0], pol.action_space.shape[0], dtype=q.dtype)
+        q_next, p_next = torch.empty_like(q), torch.empty_like(p)
+        with torch.no_grad():
+            for kk in torch.unique(k).tolist():
+                rows = k == kk
+                t0, t1 = float(self.grid[kk]), float(self.grid[kk + 1])
+                times = torch.tensor([t0, 0.5 * (t0 + t1), t1], dtype=q.dtype)
+                fl = hamiltonian_flow(
+                    h, q[rows], p[rows], times, create_graph=False, **self.flow_kwargs
+                )
+                node = 1 if self.midpoint else 0
+                u[rows] = pol.control(fl.q[:, node], fl.p[:, node], h)
+                q_next[rows], p_next[rows] = fl.q[:, 2], fl.p[:, 2]
+        return u, q_next, p_next
+
+
+class OpenLoop(_Controller):
+    """The paper's acting: the open-loop flow of ``(q0, P_φ(q0))``; rows ``(q̂_k, p̂_k)``."""
+
+    @property
+    def width(self) -> int:
+        return 2 * self.n
+
+    def start(self, q0: torch.Tensor, k0: int, deterministic: bool) -> torch.Tensor:
+        p0 = self.policy.initial_costate(q0, deterministic, self.grid, self.flow_kwargs)
+        return torch.cat([q0, p0], 1)
+
+    def act(self, rows: torch.Tensor, k: torch.Tensor, q_obs: torch.Tensor):
+        """``(u [B, m], rows for k + 1)``."""
+        n = self.n
+        u, q_next, p_next = self._interval(rows[:, :n], rows[:, n:], k)
+        return u, torch.cat([q_next, p_next], 1)
+
+
+class SweepFeedback(_Controller):
+    """Ours: the planned extremal of the learned ``h`` and neighbouring-extremal feedback.
+
+    :param sweep_substeps: implicit-midpoint nodes per control interval of the solve.
+    :param sweep_iterations: Newton iterations at most.
+    """
+
+    def __init__(self, *args, sweep_substeps: int = 1, sweep_iterations: int = 12, **kw):
+        super().__init__(*args, **kw)
+        self.sweep_substeps = int(sweep_substeps)
+        self.sweep_iterations = int(sweep_iterations)
+
+    @property
+    def width(self) -> int:
+        n = self.n
+        return self.num_steps * (2 * n + n * n)
+
+    def _times(self) -> torch.Tensor:
+        s, g = self.sweep_substeps, self.grid
+        frac = torch.arange(s, dtype=g.dtype) / s
+        inner = g[:-1, None] + (g[1:] - g[:-1])[:, None] * frac[None]
+        return torch.cat([inner.reshape(-1), g[-1:]])
+
+    def plan(self, q0: torch.Tensor, k0: int = 0, deterministic: bool = True):
+        """The extremal of the acting ``h`` from ``q0`` at ``t_{k0}`` and its gains.
+
+        Newton with a Riccati sweep from two starts, the zero costate and the flow of
+        ``P_φ(q0)``; per state the converged solution with the lowest predicted cost
+        ``Ĵ = Σ τ l̂ + g(q̂_T)`` wins. Where no start converges: the open-loop flow of
+        ``P_φ(q0)`` with zero gain.
+
+        :return: ``(q̂ [B, N−k0, n], p̂ [B, N−k0, n], S [B, N−k0, n, n], Ĵ [B])`` at the
+            control times ``t_{k0} … t_{N−1}`` (``Ĵ`` inf where no start converged).
+        """
+        pol = self.policy
+        h = pol.acting_hamiltonian
+        b, n = q0.shape
+        s = self.sweep_substeps
+        times = self._times()[k0 * s :]
+        tau = times[1:] - times[:-1]
+        with torch.no_grad():
+            p_init = pol.initial_costate(q0, deterministic, self.grid, self.flow_kwargs)
+            fl = hamiltonian_flow(h, q0, p_init, times, create_graph=False, **self.flow_kwargs)
+        flow_q = torch.nan_to_num(fl.q, nan=0.0).clamp(-1e6, 1e6)
+        flow_p = torch.nan_to_num(fl.p, nan=0.0).clamp(-1e6, 1e6)
+        best = None
+        for guess in ((None, None), (flow_q, flow_p)):
+            ex = solve_extremal(
+                h, self.terminal_cost, q0, times, *guess, max_iter=self.sweep_iterations
+            )
+            with torch.no_grad():
+                qm = 0.5 * (ex.q[:, 1:] + ex.q[:, :-1]).reshape(-1, n)
+                pm = 0.5 * (ex.p[:, 1:] + ex.p[:, :-1]).reshape(-1, n)
+                run = (model_running_cost(h, qm, pm).reshape(b, -1) * tau).sum(1)
+                j = run + self.terminal_cost(ex.q[:, -1])
+            j = torch.where(ex.converged & torch.isfinite(j), j, torch.full_like(j, math.inf))
+            if best is None:
+                best = [ex.q, ex.p, ex.gain, j]
+            else:
+                better = j < best[3]
+                for i, new in enumerate((ex.q, ex.p, ex.gain, j)):
+                    shape = (-1,) + (1,) * (new.ndim - 1)
+                    best[i] = torch.where(better.reshape(shape), new, best[i])
+        q_hat, p_hat, gain, j = best
+        failed = ~torch.isfinite(j)
+        if bool(failed.any()):
+            q_hat = torch.where(failed[:, None, None], flow_q, q_hat)
+            p_hat = torch.where(failed[:, None, None], flow_p, p_hat)
+            gain = torch.where(failed[:, None, None, None], torch.zeros_like(gain), gain)
+        nodes = torch.arange(self.num_steps - k0) * s
+        return q_hat[:, nodes], p_hat[:, nodes], gain[:, nodes], j
+
+    def start(self, q0: torch.Tensor, k0: int, deterministic: bool) -> torch.Tensor:
+        n = self.n
+        rows = torch.zeros(q0.shape[0], self.num_steps, 2 * n + n * n, dtype=q0.dtype)
+        q_hat, p_hat, gain, _ = self.plan(q0, k0, deterministic)
+        rows[:, k0:] = torch.cat([q_hat, p_hat, gain.reshape(*gain.shape[:2], n * n)], -1)
+        return rows.reshape(q0.shape[0], -1)
+
+    def act(self, rows: torch.Tensor, k: torch.Tensor, q_obs: torch.Tensor):
+        """``(u [B, m], rows)``: the plan is kept unchanged."""
+        n, b = self.n, q_obs.shape[0]
+        plan = rows.reshape(b, self.num_steps, 2 * n + n * n)
+        now = plan[torch.arange(b), k]
+        q_k, p_k, s_k = now[:, :n], now[:, n : 2 * n], now[:, 2 * n :].reshape(b, n, n)
+        p_fb = p_k + (s_k @ (q_obs - q_k)[..., None])[..., 0]
+        u, _, _ = self._interval(q_obs, p_fb, k)
+        return u, rows
+
+
+#: control-mode family -> controller class
+CONTROLLERS = {"open_loop": OpenLoop, "sweep_feedback": SweepFeedback}
+
+
+def make_controller(mode: str, policy, grid, terminal_cost, flow_kwargs, cfg, substeps: int):
+    """The controller of a :data:`~pmp_agents.config.CONTROL_MODES` name."""
+    midpoint = mode.endswith("_midpoint")
+    family = mode[: -len("_midpoint")] if midpoint else mode
+    if family == "sweep_feedback":
+        return SweepFeedback(
+            policy, grid, terminal_cost, midpoint, flow_kwargs,
+            sweep_substeps=cfg.act_sweep_substeps or substeps,
+            sweep_iterations=cfg.act_sweep_iterations,
+        )  # fmt: skip
+    return OpenLoop(policy, grid, terminal_cost, midpoint, flow_kwargs)

@@ -1,0 +1,84 @@
+"""Normalisation of the nets from counted data (ours): state, costate and output scales.
+
+The scales come from a few constant-control rollouts of train states in the true system
+(counted), values of ``f`` and forward differences of ``f`` in ``u`` at states of those
+rollouts (counted), and the declared costs (free). Nothing else of the true system is used.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from pmp_agents.envs.access import SystemAccess
+
+__all__ = ["fit_scales", "scale_cost"]
+
+#: constant controls of the scale rollouts, as fractions of the box's upper / lower bound
+_CONTROLS = (0.0, 1.0, -1.0)
+_ROLLOUT_STATES = 16
+_PROBE_STATES = 256
+
+
+def scale_cost(access: SystemAccess, pool_size: int) -> int:
+    """Counted evaluations of :func:`fit_scales` (an upper bound)."""
+    states = min(_ROLLOUT_STATES, pool_size)
+    rollouts = len(_CONTROLS) * states * access.num_steps * access.evaluations_per_step
+    probes = min(_PROBE_STATES, len(_CONTROLS) * states * (access.num_steps + 1))
+    return rollouts + probes * (access.control_dim + 1)
+
+
+def _floor(x: torch.Tensor, rel: float = 1e-3, eps: float = 1e-12) -> torch.Tensor:
+    """``x`` with components below ``rel·max(x)`` raised to it (no division by ~0)."""
+    return x.clamp_min(rel * float(x.max()) + eps)
+
+
+def fit_scales(access: SystemAccess, pool: torch.Tensor, policy, generator: torch.Generator):
+    """Set the fixed input/output scales of every net of ``policy`` from counted data.
+
+    :param access: the counted view of the true system.
+    :param pool: train states ``[P, n]``.
+    :param policy: the :class:`~pmp_agents.policies.HamiltonianPolicy`.
+    :param generator: draws the states (reproducible with the model's seed).
+    """
+    n = access.state_dim
+    pick = torch.randperm(pool.shape[0], generator=generator)[:_ROLLOUT_STATES]
+    starts = pool[pick]
+    lo, hi = access.control_bounds(starts)
+    states, costs = [], []
+    for frac in _CONTROLS:
+        u = (frac * hi if frac >= 0 else -frac * lo).expand(starts.shape[0], -1)
+        ctrl = u[:, None, :].expand(-1, access.num_steps, -1).contiguous()
+        res = access.rollout(starts, controls=ctrl)
+        states.append(res.states.reshape(-1, n))
+        if frac == 0.0:
+            costs.append(res.total_cost)
+    qs = torch.cat(states)
+    qs = qs[torch.isfinite(qs).all(1)]
+    q_shift, q_scale = qs.mean(0), qs.std(0).clamp_min(1e-6)
+    cost_zero = float(torch.cat(costs).mean())
+    rms_g = access.terminal_cost_grad(qs).detach().pow(2).mean(0).sqrt()
+    sub = qs[torch.randperm(qs.shape[0], generator=generator)[:_PROBE_STATES]]
+    f_c, f_u = access.control_jacobian_fd(sub)
+    fu = f_u.abs().sum(-1).mean(0)
+    du = float((hi - lo).max()) / 2
+    zero = torch.zeros(sub.shape[0], access.control_dim, dtype=sub.dtype)
+    l0 = access.running_cost(sub, zero).detach()
+    dl = (access.running_cost(sub, hi.expand_as(zero)) - l0).abs().mean()
+    relevance = torch.where(fu > 1e-12, dl / (fu * du).clamp_min(1e-12), torch.zeros_like(fu))
+    # costate = ∂J/∂q: zero-control cost over the state scale, or the control relevance
+    p_scale = _floor(torch.maximum(torch.minimum(rms_g, cost_zero / q_scale), relevance))
+    policy.set_scales(q_shift, q_scale, p_scale)
+    # output scale of the Hamiltonian nets: spread of p·f + l over (rollout q, p ~ N(0, p²))
+    p_probe = p_scale * torch.randn(sub.shape[0], n, dtype=sub.dtype, generator=generator)
+    h_scale = float(((p_probe * f_c).sum(-1) + l0).std().clamp_min(1e-8))
+    spread = _floor(pool.std(0))
+    for net in (policy.hamiltonian, policy.decoder_hamiltonian):
+        net.h_scale.fill_(h_scale)
+        if getattr(net, "skip", None) is not None:
+            net.skip_scale.copy_(spread)
+        if hasattr(net, "drift_scale"):
+            net.drift_scale.copy_(_floor(f_c.std(0)))
+            net.input_scale.copy_(_floor(fu))
+            net.cost_scale.fill_(float(l0.std().clamp_min(1e-3 * float(l0.abs().mean()) + 1e-8)))
+    if policy.input_gain is not None:
+        policy.input_gain.set_output_scale(_floor(fu))

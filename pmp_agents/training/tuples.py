@@ -1,0 +1,188 @@
+"""Phase-1 data and the fit of ``h_θ``: tuples queried from the true system (counted), and
+the Hamiltonian-matching and dynamics-fit losses on them.
+
+A replay tuple at a learned-flow node ``(q, p)`` is ``(q, p, û, f(q, û), l(q, û))`` with
+``h = p·f + l`` as the value target. ``û`` is the structured net's own minimiser (ours) or,
+for the paper's MLP ``h_θ``, the exact ``clip(−½ R⁻¹ f_uᵀ p)`` with ``f_u`` from counted
+forward differences of ``f`` in ``u`` (``m + 1`` evaluations; exact for a control-affine
+``f``), whose labels also train the input matrix ``B̂(q)`` the MLP acts with. Local tuples
+``(q, u, f(q, u), l(q, u))`` at random controls around the train states fit the structured
+net's ``B(q)`` where the flows' own controls leave it unidentified. At access level
+``"jacobians"`` the tuples also carry ``∂H/∂q = f_qᵀ p + l_q`` for gradient matching.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from pmp_agents.config import NeuralPMPConfig
+from pmp_agents.envs.access import SystemAccess
+from pmp_agents.training.losses import regression_loss
+from pmp_agents.training.replay import ReplayMemory
+
+__all__ = ["TupleData"]
+
+_REPLAY_BOUND = 3.0  # bounded replay: states within this many q scales ...
+_COSTATE_BOUND = 6.0  # ... and costates within this many p scales (ours)
+
+
+def _floor(x: torch.Tensor) -> torch.Tensor:
+    return x.clamp_min(1e-3 * float(x.max()) + 1e-12)
+
+
+class TupleData:
+    """The replay and local memories of phase 1 and the losses of ``h_θ`` on them.
+
+    :param cfg: the model's configuration.
+    :param policy: the :class:`~pmp_agents.policies.HamiltonianPolicy`.
+    :param access: the counted view of the true system.
+    """
+
+    def __init__(self, cfg: NeuralPMPConfig, policy, access: SystemAccess) -> None:
+        self.cfg, self.policy, self.access = cfg, policy, access
+        self.memory = ReplayMemory(cfg.buffer_size)
+        self.local = ReplayMemory(max(cfg.buffer_size // 4, 1))
+        self.structured = hasattr(policy.hamiltonian, "parts")
+
+    # ------------------------------------------------------------------ queries
+    def _bounded(self, q: torch.Tensor, p: torch.Tensor | None = None) -> torch.Tensor:
+        ok = torch.isfinite(q).all(-1)
+        if p is not None:
+            ok &= torch.isfinite(p).all(-1)
+        if self.cfg.normalize:
+            h = self.policy.hamiltonian
+            ok &= (((q - h.q_shift) / h.q_scale).abs() < _REPLAY_BOUND).all(-1)
+            if p is not None:
+                ok &= ((p / h.p_scale).abs() < _COSTATE_BOUND).all(-1)
+        return ok
+
+    def push_flows(self, q: torch.Tensor, p: torch.Tensor) -> int:
+        """Query the tuples of flow nodes ``q, p [B, K, n]`` (``nodes_per_flow`` random valid
+        nodes per flow, or all); return the number stored."""
+        q, p = q.detach(), p.detach()
+        ok = self._bounded(q, p)
+        k = self.cfg.nodes_per_flow
+        if k and k < q.shape[1]:
+            score = torch.rand(ok.shape, dtype=q.dtype).masked_fill(~ok, 2.0)
+            pick = score.topk(k, dim=1, largest=False).indices
+            keep = torch.zeros_like(ok).scatter_(1, pick, True) & ok
+        else:
+            keep = ok
+        q, p = q[keep], p[keep]
+        if q.shape[0] == 0:
+            return 0
+        cols: dict[str, torch.Tensor] = {"q": q, "p": p}
+        if self.structured:
+            with torch.no_grad():
+                u = self.policy.control(q, p, self.policy.hamiltonian)
+        else:
+            _, f_u = self.access.control_jacobian_fd(q)
+            b = torch.einsum("bnm,bn->bm", f_u, p)
+            u = -0.5 * b / self.policy.control_weights
+            lo, hi = self.access.control_bounds(q)
+            u = torch.maximum(torch.minimum(u, hi), lo)
+            cols["fu"] = f_u.reshape(q.shape[0], -1)
+        f = self.access.dynamics(q, u)
+        with torch.enable_grad():
+            qq = q.clone().requires_grad_(self.cfg.gradient_matching > 0)
+            l_val = self.access.running_cost(qq, u)
+            if self.cfg.gradient_matching > 0:
+                (l_q,) = torch.autograd.grad(l_val.sum(), qq)
+        cols.update(u=u, f=f, l=l_val.detach(), h=(p * f).sum(-1) + l_val.detach())
+        if self.cfg.gradient_matching > 0:
+            _, f_q, _ = self.access.jacobians(q, u)
+            cols["hq"] = torch.einsum("bnk,bn->bk", f_q, p) + l_q
+        return self.memory.push(**cols)
+
+    def push_local(self, q: torch.Tensor) -> int:
+        """Query ``f`` at states ``q [B, n]`` with a uniform random control and at the box
+        centre (2 evaluations per state); return the number of tuples stored."""
+        q = q.detach()
+        q = q[self._bounded(q)]
+        if q.shape[0] == 0:
+            return 0
+        lo, hi = self.access.control_bounds(q)
+        m = self.access.control_dim
+        u_rand = lo + (hi - lo) * torch.rand(q.shape[0], m, dtype=q.dtype)
+        centre = (0.5 * (lo + hi)).expand(q.shape[0], m)
+        qq, uu = torch.cat([q, q]), torch.cat([u_rand, centre])
+        anchor = torch.cat([torch.zeros(q.shape[0]), torch.ones(q.shape[0])]).to(q.dtype)
+        f = self.access.dynamics(qq, uu)
+        l_val = self.access.running_cost(qq, uu).detach()
+        return self.local.push(q=qq, u=uu, f=f, l=l_val, anchor=anchor)
+
+    # ------------------------------------------------------------------ losses
+    def _scales(self) -> dict[str, torch.Tensor]:
+        if not self.cfg.normalize:
+            one = torch.ones((), dtype=torch.float64)
+            return {"h": one, "f": one, "hq": one, "l": one, "fu": one}
+        mem = self.memory
+        out = {
+            "h": mem.column("h").std().clamp_min(1e-8),
+            "f": _floor(mem.column("f").std(0)),
+            "l": mem.column("l").std().clamp_min(1e-8),
+        }
+        if self.cfg.gradient_matching > 0:
+            out["hq"] = _floor(mem.column("hq").std(0))
+        return out
+
+    def _tuple_fit(self, net, b: dict[str, torch.Tensor], s_f, s_l) -> torch.Tensor:
+        a, b_mat, l0 = net.parts(b["q"])
+        f_hat = a + torch.einsum("bnm,bm->bn", b_mat, b["u"])
+        l_hat = l0 + (net.control_weights * b["u"] * b["u"]).sum(-1)
+        kind = self.cfg.loss_type
+        return regression_loss(f_hat / s_f, b["f"] / s_f, kind) + regression_loss(
+            l_hat / s_l, b["l"][:, 0] / s_l, kind
+        )
+
+    def local_fit(self, net) -> torch.Tensor:
+        """Tuple fit on the local memory, normalised by its own spread."""
+        mem = self.local
+        anchor = mem.column("anchor")[:, 0] > 0.5
+        s_f = _floor(mem.column("f")[anchor].std(0))
+        s_l = mem.column("l").std().clamp_min(1e-8)
+        return self._tuple_fit(net, mem.sample(self.cfg.hamiltonian_batch_size), s_f, s_l)
+
+    def hamiltonian_loss(self, net) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The weighted loss of ``net`` on a replay batch, and its terms (for logging)."""
+        cfg, kind = self.cfg, self.cfg.loss_type
+        terms: dict[str, torch.Tensor] = {}
+        total = torch.zeros((), dtype=torch.float64)
+        if len(self.memory) > 0:
+            b = self.memory.sample(cfg.hamiltonian_batch_size)
+            s = self._scales()
+            h_pred = net(b["q"], b["p"])
+            h_true = b["h"][:, 0]
+            terms["hamiltonian_residual"] = (h_pred - h_true).abs().mean().detach()
+            if cfg.beta1 > 0:
+                if cfg.normalize:  # weigh every decade of costates alike
+                    w = 1.0 / ((b["p"] / net.p_scale).norm(dim=-1) + 0.01)
+                else:
+                    w = torch.ones_like(h_pred)
+                value = regression_loss(w * h_pred / s["h"], w * h_true / s["h"], kind)
+                terms["hamiltonian"] = value
+                total = total + cfg.beta1 * value
+            if cfg.gradient_matching > 0:
+                h_q, h_p = net.gradients(b["q"], b["p"])
+                grad = regression_loss(h_p / s["f"], b["f"] / s["f"], kind) + regression_loss(
+                    h_q / s["hq"], b["hq"] / s["hq"], kind
+                )
+                terms["gradient_matching"] = grad
+                total = total + cfg.gradient_matching * grad
+            if self.structured and cfg.dynamics_fit > 0:
+                fit = self._tuple_fit(net, b, s["f"], s["l"])
+                terms["dynamics_fit"] = fit
+                total = total + cfg.dynamics_fit * fit
+            gain = self.policy.input_gain
+            if gain is not None and net is self.policy.hamiltonian:
+                scale = gain.output_scale.repeat_interleave(self.access.control_dim)
+                gain_loss = regression_loss(
+                    gain(b["q"]).reshape(b["q"].shape[0], -1) / scale, b["fu"] / scale, kind
+                )
+                terms["input_gain"] = gain_loss
+                total = total + gain_loss
+        if self.structured and cfg.local_dynamics_fit > 0 and len(self.local) > 0:
+            local = self.local_fit(net)
+            terms["local_dynamics_fit"] = local
+            total = total + cfg.local_dynamics_fit * local
+        return total, terms
