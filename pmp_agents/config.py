@@ -98,7 +98,7 @@ class NeuralPMPConfig:
     alpha2: float = 0.0
     beta1: float = 0.0
     gradient_matching: float = 0.0
-    dynamics_fit: float = 1.0
+    dynamics_fit: float = 100.0
     n_train_states: int = 640
     batch_size: int = 32
     hamiltonian_batch_size: int = 256

@@ -23,7 +23,6 @@ math (tested against autograd and against the Riccati solution of ``LQR-uneven``
 
 from __future__ import annotations
 
-import math
 import time
 import warnings
 from collections.abc import Sequence
@@ -402,9 +401,9 @@ class DiscretePMP(BaseAlgorithm):
     the Euler rollout counts its value and its Jacobian, ``1 + n + m``, so one iteration costs
     :attr:`timesteps_per_iteration` ``= batch_size·N·gradient_steps·(1 + n + m)``, plus the
     validation rollouts every ``eval_interval`` iterations; ``learn(total_timesteps)`` runs
-    ``ceil(total_timesteps / timesteps_per_iteration)`` iterations. Callbacks follow SB3's
-    schedule (one ``on_step`` per ``n_envs`` counted evaluations); :attr:`access_counts`
-    has the tally.
+    the most iterations (at least one) whose training and validation fit the budget.
+    Callbacks follow SB3's schedule (one ``on_step`` per ``n_envs`` counted evaluations);
+    :attr:`access_counts` has the tally.
 
     TensorBoard keys: ``train/loss_pmp``, ``train/cost`` (mean Euler-model J of the batch),
     ``train/loss`` (the optimised one), ``train/hu_abs_max``, ``train/grad_norm``,
@@ -608,6 +607,27 @@ class DiscretePMP(BaseAlgorithm):
         per_point = 1 + pb.state_dim + pb.control_dim
         return self.batch_size * (len(self._grid) - 1) * self.gradient_steps * per_point
 
+    def _evaluation_cost(self) -> int:
+        """Counted evaluations of one validation evaluation inside ``learn``: the true
+        rollout plus the Euler-model losses (``1 + n + m`` per point)."""
+        pb, steps = self.problem, len(self._grid) - 1
+        per_step = 1 if pb.integrator == "euler" else 4 * pb.substeps
+        return self.n_eval_states * steps * (per_step + 1 + pb.state_dim + pb.control_dim)
+
+    def _iterations_within(self, budget: int) -> int:
+        """The most iterations (at least 1) whose training and validation fit ``budget``."""
+        per_iter, per_eval = self.timesteps_per_iteration, self._evaluation_cost()
+        n = max(1, budget // per_iter)
+
+        def cost(k: int) -> int:
+            return (
+                k * per_iter + (k // self.eval_interval + (k % self.eval_interval > 0)) * per_eval
+            )
+
+        while n > 1 and cost(n) > budget:
+            n -= 1
+        return n
+
     @property
     def eval_states(self) -> th.Tensor:
         """The fixed ``"test"``-split batch ``[n_eval_states, n]`` behind ``eval/cost``."""
@@ -730,14 +750,22 @@ class DiscretePMP(BaseAlgorithm):
             self.set_env(ControlEnv(self.problem, observe_time=self.observe_time))
         per_iter = self.timesteps_per_iteration
         if total_timesteps is None:
-            total_timesteps = self.n_iterations * per_iter
-        if isinstance(total_timesteps, bool) or int(total_timesteps) != total_timesteps:
-            raise ValueError(f"total_timesteps must be an integer; received {total_timesteps!r}.")
-        if total_timesteps < 1:
-            raise ValueError(f"total_timesteps must be >= 1; received {total_timesteps}.")
-        n_iter = math.ceil(int(total_timesteps) / per_iter)
+            n_iter = self.n_iterations
+        else:
+            if isinstance(total_timesteps, bool) or int(total_timesteps) != total_timesteps:
+                raise ValueError(
+                    f"total_timesteps must be an integer; received {total_timesteps!r}."
+                )
+            if total_timesteps < 1:
+                raise ValueError(f"total_timesteps must be >= 1; received {total_timesteps}.")
+            n_iter = self._iterations_within(int(total_timesteps))
+        n_evals = n_iter // self.eval_interval + (1 if n_iter % self.eval_interval else 0)
         total_timesteps, callback = self._setup_learn(
-            n_iter * per_iter, callback, reset_num_timesteps, tb_log_name, progress_bar
+            n_iter * per_iter + n_evals * self._evaluation_cost(),
+            callback,
+            reset_num_timesteps,
+            tb_log_name,
+            progress_bar,
         )
         if reset_num_timesteps:
             self._iterations = 0
