@@ -407,8 +407,10 @@ class ControlEnv(gym.Env):
     rewards of an episode is ``-J``.
 
     ## Starting State
-    ``problem.sample_initial_states(1, "train", np_random)``; ``reset(options={"split":
-    "test"})`` samples the test split and ``reset(options={"state": q0})`` starts at ``q0``.
+    ``problem.sample_initial_states(1, split, np_random)`` with the env's ``split``
+    (``"train"`` by default; ``gymnasium.make(id, split="test")`` makes an evaluation env);
+    ``reset(options={"split": "test"})`` overrides it for one episode and
+    ``reset(options={"state": q0})`` starts at ``q0``.
 
     ## Episode End
     ``terminated=True`` after ``N = T/dt`` steps, never ``truncated``: the finite-horizon
@@ -421,8 +423,9 @@ class ControlEnv(gym.Env):
     ``terminal_cost`` (``g(q_T)`` on the last step, else 0), ``t`` (time of the new state).
 
     ## Arguments
-    ``problem`` (instance, class or ``"module:Class"``), ``observe_time`` (bool),
-    ``render_mode`` (``"rgb_array"``/``"human"``), and problem kwargs such as ``horizon``,
+    ``problem`` (instance, class or ``"module:Class"``), ``observe_time`` (bool), ``split``
+    (``"train"``/``"test"``: where ``reset`` draws initial states), ``render_mode``
+    (``"rgb_array"``/``"human"``), and problem kwargs such as ``horizon``,
     ``dt``, ``substeps``: ``gymnasium.make("Pendulum-cont", horizon=2.0, dt=0.02)``.
     """
 
@@ -433,10 +436,17 @@ class ControlEnv(gym.Env):
         problem: Any,
         observe_time: bool = False,
         render_mode: str | None = None,
+        split: str = "train",
         **problem_kwargs: Any,
     ) -> None:
         super().__init__()
         self.problem = resolve_problem(problem, **problem_kwargs)
+        if split not in SPLITS:
+            raise ValueError(
+                f"split must be one of {SPLITS}; received {split!r}. To fix, pass "
+                "split='test' for an evaluation env or leave it out for the train split."
+            )
+        self.split = split
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']} or None; "
@@ -527,7 +537,7 @@ class ControlEnv(gym.Env):
                 "of shape (n,)) and/or 'split' ('train' or 'test')."
             )
         n = self.problem.state_dim
-        split = options.get("split", "train")
+        split = options.get("split", self.split)
         if split not in SPLITS:
             raise ValueError(
                 f"options['split'] must be one of {SPLITS}; received {split!r}. To fix, pass "

@@ -127,6 +127,12 @@ def test_reset_options_state_and_split(env_id):
     test = np.array([env.reset(seed=i, options={"split": "test"})[0] for i in range(200)])
     ref = pb.sample_initial_states(20000, "test", np.random.default_rng(0)).numpy()
     assert np.all(test.min(0) >= ref.min(0) - 1e-6) and np.all(test.max(0) <= ref.max(0) + 1e-6)
+    # an evaluation env: gym.make(id, split="test") draws the same states as the option
+    eval_env = quiet_make(env_id, split="test").unwrapped
+    same = np.array([eval_env.reset(seed=i)[0] for i in range(200)])
+    np.testing.assert_array_equal(same, test)
+    with pytest.raises(ValueError, match="split must be one of"):
+        quiet_make(env_id, split="validation")
 
 
 @pytest.mark.parametrize("env_id", IDS)
