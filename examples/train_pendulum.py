@@ -34,20 +34,23 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
+    iterations = {
+        "forward_iterations": args.forward_iterations,
+        "backward_iterations": args.backward_iterations,
+    }
     model = NeuralPMP(
         "Pendulum-cont",
         preset=args.preset,
         seed=args.seed,
-        forward_iterations=args.forward_iterations,
-        backward_iterations=args.backward_iterations,
         tensorboard_log=args.tensorboard_log,
+        **{k: v for k, v in iterations.items() if v is not None},
     )
     t0 = time.time()
     model.learn()  # paper settings: phase 1 (Forward) then phase 2 (Backward)
     wall = time.time() - t0
 
     problem = model.problem
-    q0 = problem.sample_initial_states(args.n_test, "test", np.random.default_rng(0))
+    q0 = problem.sample_initial_states(args.n_test, "test", np.random.default_rng(0)).double()
     true = rollout_model(model, problem, q0)
     q_hat, _ = model.learned_flow(q0)
     result = {
@@ -58,6 +61,11 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     }
     print(f"NeuralPMP ({args.preset}, control_mode={model.control_mode}) on Pendulum-cont")
     print(f"  phases completed: {model.completed_phases}; training {wall:.1f} s")
+    counts = model.access_counts
+    print(
+        f"  took {counts['total']:,} counted evaluations of f ({counts['dynamics_values']:,} "
+        f"values, {counts['rollout_evaluations']:,} in rollouts, {counts['jacobians']} Jacobians)"
+    )
     print(
         f"  true dynamics : J = {result['true_J']:.4f}  eval(q_T) = {result['true_eval_T']:.4f}"
         f"  (oracle J* = {ORACLE_J}, zero control {ZERO_J})"
