@@ -27,6 +27,7 @@ __all__ = [
     "LQRUnevenProblem",
     "MountainCarProblem",
     "PendulumProblem",
+    "VARIANT_IDS",
     "RiccatiSolution",
     "Rollout",
     "ScalarFormProblem",
@@ -48,15 +49,32 @@ ENV_IDS: dict[str, type[ControlProblem]] = {
 }
 
 
+#: registered variant id -> (base id in :data:`ENV_IDS`, the kwargs it fixes). Tools that key
+#: settings by the Gymnasium id (rl-baselines3-zoo's YAML, its log folders) see each variant
+#: as its own env: ``{id}-time`` observes ``t/T``; ``MountainCar-cont-T200`` is the long
+#: horizon of the paper's appendix (``horizon=200, dt=1, substeps=2``).
+VARIANT_IDS: dict[str, tuple[str, dict[str, Any]]] = {
+    **{f"{env_id}-time": (env_id, {"observe_time": True}) for env_id in ENV_IDS},
+    "MountainCar-cont-T200": ("MountainCar-cont", {"horizon": 200, "dt": 1, "substeps": 2}),
+    "MountainCar-cont-T200-time": (
+        "MountainCar-cont",
+        {"horizon": 200, "dt": 1, "substeps": 2, "observe_time": True},
+    ),
+}
+
+
 def register_envs() -> None:
-    """Register :data:`ENV_IDS` with Gymnasium (idempotent; no ``max_episode_steps``)."""
-    for env_id, cls in ENV_IDS.items():
+    """Register :data:`ENV_IDS` and :data:`VARIANT_IDS` with Gymnasium (idempotent; no
+    ``max_episode_steps``)."""
+    ids = {env_id: (env_id, {}) for env_id in ENV_IDS} | VARIANT_IDS
+    for env_id, (base, fixed) in ids.items():
         if env_id in gym.registry:
             continue
+        cls = ENV_IDS[base]
         gym.register(
             id=env_id,
             entry_point="pmp_agents.envs.core:ControlEnv",
-            kwargs={"problem": f"{cls.__module__}:{cls.__qualname__}"},
+            kwargs={"problem": f"{cls.__module__}:{cls.__qualname__}", **fixed},
         )
 
 
