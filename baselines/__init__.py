@@ -1,15 +1,17 @@
 """Baselines for the control envs: the trajectory-optimisation oracle, zero/random/open-loop
-policies and Stable-Baselines3 PPO/SAC runners with tuned rl-zoo-style hyperparameters.
+policies, and PPO/SAC (and NeuralPMP) through rl-baselines3-zoo with this package's YAML.
 
 Modules (imported lazily, so ``import pmp_agents.baselines`` stays cheap):
 
 - :mod:`pmp_agents.baselines.oracle`: :func:`solve_oracle` → :class:`OracleResult`.
 - :mod:`pmp_agents.baselines.policies`: :class:`ZeroControlPolicy`,
   :class:`RandomControlPolicy`, :class:`OpenLoopPolicy`.
-- :mod:`pmp_agents.baselines.sb3_runner`: :func:`load_hyperparams`, :func:`make_sb3_env`,
-  :func:`train_sb3`, :func:`load_sb3`.
+- :mod:`pmp_agents.baselines.zoo` (needs ``rl_zoo3``, in the ``bench`` extra):
+  :func:`train_sb3`, :func:`load_sb3`, :func:`load_hyperparams`, :func:`conf_file`,
+  :func:`zoo_env_id`, :func:`register_neuralpmp`.
 
-Command line: ``python -m pmp_agents.baselines train|oracle ...``.
+Command line: ``pmp-baselines train|enjoy|evaluate|oracle|conf-file ...`` (also
+``python -m pmp_agents.baselines``).
 """
 
 from __future__ import annotations
@@ -18,15 +20,17 @@ import importlib
 from typing import Any
 
 __all__ = [
-    "OracleResult",
-    "solve_oracle",
-    "ZeroControlPolicy",
-    "RandomControlPolicy",
     "OpenLoopPolicy",
+    "OracleResult",
+    "RandomControlPolicy",
+    "ZeroControlPolicy",
+    "conf_file",
     "load_hyperparams",
-    "make_sb3_env",
-    "train_sb3",
     "load_sb3",
+    "register_neuralpmp",
+    "solve_oracle",
+    "train_sb3",
+    "zoo_env_id",
 ]
 
 _WHERE = {
@@ -35,10 +39,12 @@ _WHERE = {
     "ZeroControlPolicy": "policies",
     "RandomControlPolicy": "policies",
     "OpenLoopPolicy": "policies",
-    "load_hyperparams": "sb3_runner",
-    "make_sb3_env": "sb3_runner",
-    "train_sb3": "sb3_runner",
-    "load_sb3": "sb3_runner",
+    "conf_file": "zoo",
+    "load_hyperparams": "zoo",
+    "load_sb3": "zoo",
+    "register_neuralpmp": "zoo",
+    "train_sb3": "zoo",
+    "zoo_env_id": "zoo",
 }
 
 

@@ -1,117 +1,153 @@
-"""Command line of :mod:`pmp_agents.baselines`.
-
-``python -m pmp_agents.baselines train --algo sac --env Pendulum-cont [--observe-time]
-[--timesteps N] [--seed S] [--out DIR]`` trains with the YAML hyperparameters and writes, in
-``DIR/{env}__{algo}__{seed}__{time}/``: ``model.zip``, TensorBoard logs (``tb/``) and
-``args.json`` (arguments, hyperparameters, wall time, and the true-dynamics mean ``J`` on the
-test states unless ``--eval-states 0``).
-
-``python -m pmp_agents.baselines oracle --env Pendulum-cont [--n-states 2000]`` prints the
-oracle's mean ``J`` on the test states and its convergence report.
-
-``--horizon/--dt/--substeps`` change the problem (e.g. ``--env MountainCar-cont --horizon
-200 --dt 1 --substeps 2``).
-"""
+"""Command line of pmp_agents.baselines: the RL rows through rl-baselines3-zoo, their
+evaluation on the benchmark's test states, and the trajectory-optimisation oracle."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
-import time
+import textwrap
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from pmp_agents.envs import ENV_IDS
+from pmp_agents.envs import ENV_IDS, VARIANT_IDS
 
-from .sb3_runner import ALGOS, env_problem, split_variant, train_sb3
+_ZOO_SCRIPTS = ("train", "enjoy")
+
+_EPILOG = """\
+examples:
+  # train SAC with t/T in the observation (zoo options; -n overrides n_timesteps)
+  pmp-baselines train --algo sac --env Pendulum-cont-time --seed 0 -f logs
+  # the same with the zoo's own script
+  python -m rl_zoo3.train --algo sac --env Pendulum-cont-time --gym-packages pmp_agents \\
+      --conf-file "$(pmp-baselines conf-file sac)"
+  # tune PPO with Optuna (TPE sampler, median pruner, a study shared through sqlite)
+  pmp-baselines train --algo ppo --env Pendulum-cont-time -optimize --n-trials 20 \\
+      -n 50000 --n-evaluations 5 --sampler tpe --pruner median \\
+      --storage sqlite:///ppo_pendulum.db --study-name ppo-pendulum
+  # NeuralPMP through the zoo (only this CLI can pass --algo neuralpmp to the zoo)
+  pmp-baselines train --algo neuralpmp --env Pendulum-cont -f logs
+  # watch the latest run (the zoo's enjoy) and score it on the 2000 test states
+  pmp-baselines enjoy --algo sac --env Pendulum-cont-time -f logs --no-render -n 200
+  pmp-baselines evaluate --algo sac --env Pendulum-cont-time -f logs
+  # the oracle's J on the test states
+  pmp-baselines oracle --env MountainCar-cont --horizon 200 --dt 1 --substeps 2
+
+env ids: {ids}
+  "-time" ids append t/T to the observation (observe_time=True); MountainCar-cont-T200
+  has horizon 200, dt 1, substeps 2. The YAML entries are keyed by these ids.
+
+installed commands: pmp-baselines (this one, also python -m pmp_agents.baselines),
+pmp-benchmark (the full benchmark), rl_zoo3 (the zoo's train/enjoy/plot scripts; add
+--gym-packages pmp_agents and --conf-file there yourself).
+"""
+
+_ZOO_HELP = """\
+{script} runs rl-baselines3-zoo's {script} script (python -m rl_zoo3.{script}) with
+NeuralPMP registered as --algo neuralpmp, --gym-packages pmp_agents added, and, for train
+with --algo ppo, sac or neuralpmp, --conf-file set to this package's YAML unless given.
+All other options are the zoo's; its own option list follows.
+"""
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults after every option's help; descriptions and examples kept as written."""
 
 
 def _env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    kwargs: dict[str, Any] = {}
-    for key in ("horizon", "dt", "substeps"):
-        val = getattr(args, key)
-        if val is not None:
-            kwargs[key] = val
-    return kwargs
+    return {k: getattr(args, k) for k in ("horizon", "dt", "substeps") if getattr(args, k)}
 
 
 def _test_states(problem: Any, n: int, seed: int) -> torch.Tensor:
     return problem.sample_initial_states(n, "test", np.random.default_rng(seed))
 
 
-def _cmd_train(args: argparse.Namespace) -> int:
+def _saved_env_kwargs(run_dir: Path, env_id: str) -> dict[str, Any]:
+    """The ``env_kwargs`` a zoo run was trained with (its ``{env}/args.yml``), else {}."""
+    import yaml
+
+    path = run_dir / env_id / "args.yml"
+    if not path.is_file():
+        return {}
+    with path.open() as fh:
+        # the zoo writes this file with Python tags and reads it back the same way (enjoy.py)
+        saved = yaml.load(fh, Loader=yaml.UnsafeLoader)  # noqa: S506
+    return dict(saved.get("env_kwargs") or {})
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+    from huggingface_sb3 import EnvironmentName
+    from rl_zoo3.utils import get_model_path
+
     from pmp_agents.evaluation import rollout_model
 
+    from .zoo import load_sb3
+
     torch.set_num_threads(args.threads)
-    env_kwargs = _env_kwargs(args)
-    base, _ = split_variant(args.env)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    tag = args.env.replace("@", "-") + ("-time" if args.observe_time else "")
-    run_name = f"{tag}__{args.algo}__{args.seed}__{stamp}"
-    run_dir = Path(args.out) / run_name
-    run_dir.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    model = train_sb3(
-        args.algo,
-        args.env,
-        observe_time=args.observe_time,
-        seed=args.seed,
-        total_timesteps=args.timesteps,
-        env_kwargs=env_kwargs or None,
-        tensorboard_log=str(run_dir / "tb"),
-        tb_log_name=run_name,
-        save_path=run_dir / "model.zip",
-        verbose=args.verbose,
-        progress_bar=args.progress_bar,
-    )
-    wall = time.perf_counter() - start
-    params = dict(model.pmp_hyperparams)  # type: ignore[attr-defined]
-    record: dict[str, Any] = {
-        "run_name": run_name,
-        "args": vars(args),
-        "hyperparams": {k: (v if _jsonable(v) else repr(v)) for k, v in params.items()},
-        "train_wall_s": wall,
-        "timesteps": int(model.num_timesteps),
-        "model": str(run_dir / "model.zip"),
+    if args.model:
+        model_path = Path(args.model)
+        run_dir = model_path.parent
+    else:
+        try:
+            _, found, log_path = get_model_path(
+                args.exp_id, args.folder, args.algo, EnvironmentName(args.env), args.load_best
+            )
+        except (AssertionError, ValueError) as err:
+            raise SystemExit(
+                f"no {args.algo} run for {args.env} in {args.folder!r} (exp id {args.exp_id}): "
+                f"{err}. To fix, pass the --folder (-f) used for training, or --model PATH."
+            ) from err
+        model_path, run_dir = Path(found), Path(log_path)
+    env_kwargs = {**_saved_env_kwargs(run_dir, args.env), **_env_kwargs(args)}
+    env = gym.make(args.env, **env_kwargs)
+    problem, observe_time = env.unwrapped.problem, env.unwrapped.observe_time
+    env.close()
+    model = load_sb3(args.algo, model_path)
+    q0 = _test_states(problem, args.n_states, args.test_seed)
+    result = rollout_model(model, problem, q0, observe_time)
+    record = {
+        "model": str(model_path),
+        "algo": args.algo,
+        "env": args.env,
+        "env_kwargs": env_kwargs,
+        "observe_time": bool(observe_time),
+        "n_states": args.n_states,
+        "test_seed": args.test_seed,
+        "num_timesteps": int(model.num_timesteps),
+        "mean_J": float(result.total_cost.mean()),
+        "mean_terminal_eval": float(result.eval_costs[:, -1].mean()),
     }
-    if args.eval_states > 0:
-        problem = env_problem(base, params["env_kwargs"])
-        q0 = _test_states(problem, args.eval_states, args.test_seed)
-        result = rollout_model(model, problem, q0, args.observe_time)
-        record["eval"] = {
-            "n_states": args.eval_states,
-            "test_seed": args.test_seed,
-            "mean_J": float(result.total_cost.mean()),
-            "mean_terminal_eval": float(result.eval_costs[:, -1].mean()),
-        }
-    (run_dir / "args.json").write_text(json.dumps(record, indent=2, default=str))
-    msg = f"{run_name}: {record['timesteps']} steps in {wall:.1f} s"
-    if "eval" in record:
-        mean_j = record["eval"]["mean_J"]
-        msg += f", true-dynamics mean J = {mean_j:.6g} on {args.eval_states} test states"
-    print(msg)
-    print(f"saved to {run_dir}")
+    print(
+        f"{args.algo} {args.env} ({model_path}): true-dynamics mean J = {record['mean_J']:.6g}, "
+        f"mean eval(q_T) = {record['mean_terminal_eval']:.6g} on {args.n_states} test states "
+        f"(seed {args.test_seed})"
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps(record, indent=2, default=str))
     return 0
 
 
-def _jsonable(value: Any) -> bool:
-    try:
-        json.dumps(value)
-    except TypeError:
-        return False
-    return True
+def _cmd_conf_file(args: argparse.Namespace) -> int:
+    from .zoo import conf_file
+
+    print(conf_file(args.algo))
+    return 0
 
 
 def _cmd_oracle(args: argparse.Namespace) -> int:
+    from pmp_agents.envs import get_problem
+
     from .oracle import solve_oracle
 
     torch.set_num_threads(args.threads)
-    base, _ = split_variant(args.env)
-    problem = env_problem(base, _env_kwargs(args))
+    base, fixed = VARIANT_IDS.get(args.env, (args.env, {}))
+    fixed = {k: v for k, v in fixed.items() if k != "observe_time"}
+    problem = get_problem(base, **{**fixed, **_env_kwargs(args)})
     q0 = _test_states(problem, args.n_states, args.test_seed)
     restarts = args.restarts.split(",") if args.restarts else None
     res = solve_oracle(
@@ -142,45 +178,145 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
     return 0
 
 
+def _wrap(text: str) -> str:
+    return textwrap.fill(text, width=88)
+
+
+def _prog() -> str:
+    name = os.path.basename(sys.argv[0])
+    return name if name == "pmp-baselines" else "python -m pmp_agents.baselines"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``python -m pmp_agents.baselines``."""
+    """The argument parser of ``pmp-baselines`` / ``python -m pmp_agents.baselines``."""
+    ids = ", ".join([*ENV_IDS, *VARIANT_IDS])
     parser = argparse.ArgumentParser(
-        prog="python -m pmp_agents.baselines", description=__doc__.split("\n\n")[0]
+        prog=_prog(),
+        description=_wrap(
+            "Baselines of pmp-agents. PPO, SAC and NeuralPMP train, tune (Optuna) and replay "
+            "through rl-baselines3-zoo with this package's hyperparameters; evaluate scores a "
+            "trained model on the benchmark's test states; oracle solves the test states by "
+            "direct trajectory optimisation (the physical limit of every row)."
+        ),
+        epilog=_EPILOG.format(ids=ids),
+        formatter_class=_HelpFormatter,
     )
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for script in _ZOO_SCRIPTS:
+        sub.add_parser(
+            script,
+            help=f"rl-baselines3-zoo's {script} (options: pmp-baselines {script} --help)",
+            add_help=False,
+        )
 
     def common(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--env", required=True, help=f"env id: {', '.join(ENV_IDS)}")
-        p.add_argument("--horizon", type=float, default=None, help="problem horizon T")
-        p.add_argument("--dt", type=float, default=None, help="control interval")
-        p.add_argument("--substeps", type=int, default=None, help="RK4 substeps per interval")
-        p.add_argument("--seed", type=int, default=0)
+        p.add_argument(
+            "--env",
+            default="Pendulum-cont",
+            choices=[*ENV_IDS, *VARIANT_IDS],
+            metavar="ENV",
+            help="env id (see the list below the commands)",
+        )
+        p.add_argument(
+            "--horizon",
+            type=float,
+            default=None,
+            help="problem horizon T in time units (unset: the id's)",
+        )
+        p.add_argument(
+            "--dt",
+            type=float,
+            default=None,
+            help="control interval in time units (unset: the id's)",
+        )
+        p.add_argument(
+            "--substeps",
+            type=int,
+            default=None,
+            help="RK4 substeps per control interval (unset: the id's)",
+        )
+        p.add_argument("--n-states", type=int, default=2000, help="number of test states")
         p.add_argument("--test-seed", type=int, default=0, help="seed of the test states")
-        p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+        p.add_argument("--threads", type=int, default=1, help="torch threads")
+        p.add_argument("--json", default=None, help="also write the result to this JSON file")
 
-    train = sub.add_parser("train", help="train PPO or SAC with the YAML hyperparameters")
-    common(train)
-    train.add_argument("--algo", required=True, choices=sorted(ALGOS))
-    train.add_argument("--observe-time", action="store_true", help="append t/T to observations")
-    train.add_argument("--timesteps", type=int, default=None, help="default: YAML n_timesteps")
-    train.add_argument("--out", default="runs/baselines", help="output folder")
-    train.add_argument("--eval-states", type=int, default=2000, help="0 to skip evaluation")
-    train.add_argument("--verbose", type=int, default=0)
-    train.add_argument("--progress-bar", action="store_true")
-    train.set_defaults(func=_cmd_train)
+    evaluate = sub.add_parser(
+        "evaluate",
+        help="true-dynamics mean J of a trained model on the test states",
+        description=_wrap(
+            "Load a model trained by the zoo (the latest run in FOLDER/ALGO/ENV_n/ unless "
+            "--exp-id or --model) and roll it out in the true dynamics from the benchmark's "
+            "test states. The env kwargs it was trained with are read from the run's args.yml."
+        ),
+        formatter_class=_HelpFormatter,
+    )
+    common(evaluate)
+    evaluate.add_argument(
+        "--algo",
+        default="ppo",
+        choices=["ppo", "sac", "neuralpmp"],
+        help="algorithm of the saved model",
+    )
+    evaluate.add_argument("-f", "--folder", default="logs", help="the zoo's log folder")
+    evaluate.add_argument(
+        "--exp-id", type=int, default=0, help="run number ENV_n in the log folder (0: the latest)"
+    )
+    evaluate.add_argument(
+        "--load-best",
+        action="store_true",
+        help="load best_model.zip (saved by the zoo's EvalCallback)",
+    )
+    evaluate.add_argument(
+        "--model", default=None, help="path of a saved model (.zip) instead of the log folder"
+    )
+    evaluate.set_defaults(func=_cmd_evaluate)
 
-    oracle = sub.add_parser("oracle", help="trajectory-optimisation oracle on the test states")
+    oracle = sub.add_parser(
+        "oracle",
+        help="trajectory-optimisation oracle on the test states",
+        description=_wrap(
+            "Direct optimisation of the piecewise-constant controls through the differentiable "
+            "rollout (box-projected, with restarts) from every test state; prints its mean J."
+        ),
+        formatter_class=_HelpFormatter,
+    )
     common(oracle)
-    oracle.add_argument("--n-states", type=int, default=2000)
-    oracle.add_argument("--restarts", default=None, help="comma-separated initial guesses")
-    oracle.add_argument("--max-iters", type=int, default=None)
-    oracle.add_argument("--json", default=None, help="write the report to this file")
+    oracle.add_argument("--seed", type=int, default=0, help="seed of the random restarts")
+    oracle.add_argument(
+        "--restarts",
+        default=None,
+        help="comma-separated initial guesses (unset: the oracle's)",
+    )
+    oracle.add_argument(
+        "--max-iters",
+        type=int,
+        default=None,
+        help="optimiser iterations per restart (unset: the oracle's)",
+    )
     oracle.set_defaults(func=_cmd_oracle)
+
+    conf = sub.add_parser(
+        "conf-file",
+        help="print the path of this package's zoo YAML (for --conf-file)",
+        formatter_class=_HelpFormatter,
+    )
+    conf.add_argument(
+        "algo", nargs="?", default="ppo", choices=["ppo", "sac", "neuralpmp"], help="algorithm"
+    )
+    conf.set_defaults(func=_cmd_conf_file)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit status."""
+    """Entry point of ``pmp-baselines``; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in _ZOO_SCRIPTS:
+        from .zoo import run_zoo_script
+
+        if "-h" in argv[1:] or "--help" in argv[1:]:
+            print(_ZOO_HELP.format(script=argv[0]))
+        run_zoo_script(argv[0], argv[1:])
+        return 0
     args = build_parser().parse_args(argv)
     return int(args.func(args))
 

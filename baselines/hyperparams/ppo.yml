@@ -1,9 +1,15 @@
-# PPO hyperparameters for the pmp-agents control envs (rl-baselines3-zoo format).
+# PPO hyperparameters for the pmp-agents control envs, in rl-baselines3-zoo's format: read
+# by the zoo itself (`python -m rl_zoo3.train --algo ppo --env Pendulum-cont --gym-packages
+# pmp_agents --conf-file <this file>`) and by pmp_agents.baselines.train_sb3.
 #
-# Keys: env id (or "id@variant" with its own env_kwargs); n_timesteps, policy, n_envs,
-# env_kwargs, policy_kwargs (string or dict) and any PPO constructor kwarg; an optional
-# `observe_time:` block holds overrides used when the observation has t/T appended.
-# Learning rates may be "lin_<x>" (linear decay to 0).
+# One entry per Gymnasium id, as the zoo keys them: `{id}-time` are the observe_time=True
+# variants and `MountainCar-cont-T200[-time]` the long-horizon MountainCar (registered by
+# `import pmp_agents`, see pmp_agents.envs.VARIANT_IDS). Variants that share settings are
+# YAML aliases (`*name`). Keys: n_timesteps, policy, n_envs, policy_kwargs and any PPO
+# constructor kwarg; learning rates may be "lin_<x>" (linear decay to 0).
+# Keep env kwargs out of these entries: the zoo does not pass a YAML `env_kwargs` to its
+# evaluation env (rl_zoo3/exp_manager.py binds eval_env_kwargs before it reads the YAML),
+# so the variants fix theirs in the registered id instead.
 #
 # How these were tuned (2026-12-12, 1 torch thread, one run at a time on a 2-core machine
 # shared with other jobs, so walls are pessimistic; J = mean true-dynamics total cost of the
@@ -23,11 +29,11 @@
 #     ≈ zero control (J 1.70): a short run suffices.
 #   LQR-uneven: 4 steps per episode; short run (not tuned: a feedback policy u(q, t) can be
 #     optimal there, see pmp_agents.benchmark.lqr_study).
-#   MountainCar-cont@T200 (horizon 200, dt 1, substeps 2): not tuned. With t/T, 200k steps
+#   MountainCar-cont-T200 (horizon 200, dt 1, substeps 2): not tuned. With t/T, 200k steps
 #     (81 s): J = 4507 on 200 test states, worse than zero control (3862; oracle 58.5,
 #     SPEC 56.45); the curve (500 states) swung 1081 (25k) -> 13129 (100k) -> 6632 (200k).
 #     The car has to discover pumping over 200-step episodes; this budget does not do it.
-Pendulum-cont:
+Pendulum-cont: &pendulum
   n_timesteps: 200000
   policy: MlpPolicy
   n_envs: 8
@@ -38,7 +44,7 @@ Pendulum-cont:
   gae_lambda: 0.95
   learning_rate: 3.0e-4
   policy_kwargs: "dict(net_arch=[64, 64])"
-CartPole-cont:
+CartPole-cont: &cartpole
   n_timesteps: 200000
   policy: MlpPolicy
   n_envs: 8
@@ -49,25 +55,31 @@ CartPole-cont:
   gae_lambda: 0.95
   learning_rate: 3.0e-4
   policy_kwargs: "dict(net_arch=[64, 64])"
-MountainCar-cont:
+MountainCar-cont: &mountaincar
   n_timesteps: 20000
   policy: MlpPolicy
   n_envs: 8
   n_steps: 64
   batch_size: 128
   policy_kwargs: "dict(net_arch=[64, 64])"
-LQR-uneven:
+LQR-uneven: &lqr
   n_timesteps: 20000
   policy: MlpPolicy
   n_envs: 8
   n_steps: 64
   batch_size: 128
   policy_kwargs: "dict(net_arch=[64, 64])"
-MountainCar-cont@T200:
-  env_kwargs: {horizon: 200, dt: 1, substeps: 2}
+MountainCar-cont-T200: &mountaincar_t200
   n_timesteps: 200000
   policy: MlpPolicy
   n_envs: 8
   n_steps: 256
   batch_size: 256
   policy_kwargs: "dict(net_arch=[64, 64])"
+
+# observe_time=True variants: the same settings (the t/T results above used them)
+Pendulum-cont-time: *pendulum
+CartPole-cont-time: *cartpole
+MountainCar-cont-time: *mountaincar
+LQR-uneven-time: *lqr
+MountainCar-cont-T200-time: *mountaincar_t200

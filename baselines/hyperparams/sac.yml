@@ -1,7 +1,5 @@
-# SAC hyperparameters for the pmp-agents control envs (rl-baselines3-zoo format).
-#
-# Keys as in ppo.yml (env id or "id@variant"; n_timesteps, policy, n_envs, env_kwargs,
-# policy_kwargs, SAC kwargs; optional `observe_time:` override block).
+# SAC hyperparameters for the pmp-agents control envs, in rl-baselines3-zoo's format (see
+# ppo.yml for the keys, the `-time` / `-T200` ids and why there are no env_kwargs here).
 #
 # How these were tuned (2026-12-12, 1 torch thread, one run at a time on a shared 2-core
 # machine; J = mean true-dynamics cost of the deterministic policy on the 2000 test states,
@@ -21,10 +19,10 @@
 #     before: SAC 0.13-0.27; PPO reaches 7.9e-4).
 #   MountainCar-cont (T=1): 3k steps -> 1.7015 (≈ zero control 1.70; nothing is reachable).
 #   LQR-uneven: short run, not tuned.
-#   MountainCar-cont@T200 (horizon 200, dt 1, substeps 2), with t/T, 20k steps (152 s):
+#   MountainCar-cont-T200 (horizon 200, dt 1, substeps 2), with t/T, 20k steps (152 s):
 #     J = 713 on 200 test states (zero control 3862, oracle 58.5, SPEC 56.45); curve 24717
 #     (2.5k) -> 1554 (5k) -> 1005 (10k) -> 754 (15k) -> 706 (20k): still improving; not tuned.
-Pendulum-cont:
+Pendulum-cont: &pendulum
   n_timesteps: 20000
   policy: MlpPolicy
   learning_rate: 1.0e-3
@@ -35,7 +33,7 @@ Pendulum-cont:
   train_freq: 1
   gradient_steps: 1
   policy_kwargs: "dict(net_arch=[64, 64])"
-CartPole-cont:
+CartPole-cont: &cartpole
   n_timesteps: 10000
   policy: MlpPolicy
   learning_rate: 1.0e-3
@@ -44,25 +42,31 @@ CartPole-cont:
   batch_size: 256
   gamma: 0.99
   policy_kwargs: "dict(net_arch=[64, 64])"
-MountainCar-cont:
+MountainCar-cont: &mountaincar
   n_timesteps: 3000
   policy: MlpPolicy
   learning_rate: 1.0e-3
   buffer_size: 100000
   learning_starts: 1000
   policy_kwargs: "dict(net_arch=[64, 64])"
-LQR-uneven:
+LQR-uneven: &lqr
   n_timesteps: 5000
   policy: MlpPolicy
   learning_rate: 1.0e-3
   buffer_size: 100000
   learning_starts: 500
   policy_kwargs: "dict(net_arch=[64, 64])"
-MountainCar-cont@T200:
-  env_kwargs: {horizon: 200, dt: 1, substeps: 2}
+MountainCar-cont-T200: &mountaincar_t200
   n_timesteps: 20000
   policy: MlpPolicy
   learning_rate: 1.0e-3
   buffer_size: 100000
   learning_starts: 2000
   policy_kwargs: "dict(net_arch=[64, 64])"
+
+# observe_time=True variants: the same settings (the t/T results above used them)
+Pendulum-cont-time: *pendulum
+CartPole-cont-time: *cartpole
+MountainCar-cont-time: *mountaincar
+LQR-uneven-time: *lqr
+MountainCar-cont-T200-time: *mountaincar_t200

@@ -505,7 +505,7 @@ def _make_env(ctx: RunContext, observe_time: bool = False):
 
 def _sb3_runner(algo: str, observe_time: bool) -> FamilyRunner:
     def run(ctx: RunContext, keys: list[str]) -> list[RowOutcome]:
-        from pmp_agents.baselines.sb3_runner import train_sb3
+        from pmp_agents.baselines import train_sb3
 
         key = keys[0]
         overrides = _quick_sb3_overrides(algo, ctx) if ctx.config.quick else None
