@@ -7,7 +7,7 @@ Modules (imported lazily, so ``import pmp_agents.baselines`` stays cheap):
 - :mod:`pmp_agents.baselines.policies`: :class:`ZeroControlPolicy`,
   :class:`RandomControlPolicy`, :class:`OpenLoopPolicy`.
 - :mod:`pmp_agents.baselines.zoo` (needs ``rl_zoo3``, in the ``bench`` extra):
-  :func:`train_sb3`, :func:`load_sb3`, :func:`load_hyperparams`, :func:`conf_file`,
+  :func:`train_sb3`, :func:`load_sb3`, :func:`conf_file`,
   :func:`zoo_env_id`, :func:`register_neuralpmp`.
 
 Command line: ``pmp-baselines train|enjoy|evaluate|oracle|conf-file ...`` (also
@@ -25,7 +25,6 @@ __all__ = [
     "RandomControlPolicy",
     "ZeroControlPolicy",
     "conf_file",
-    "load_hyperparams",
     "load_sb3",
     "register_neuralpmp",
     "solve_oracle",
@@ -40,7 +39,6 @@ _WHERE = {
     "RandomControlPolicy": "policies",
     "OpenLoopPolicy": "policies",
     "conf_file": "zoo",
-    "load_hyperparams": "zoo",
     "load_sb3": "zoo",
     "register_neuralpmp": "zoo",
     "train_sb3": "zoo",

@@ -209,101 +209,49 @@ def build_parser() -> argparse.ArgumentParser:
             add_help=False,
         )
 
-    def common(p: argparse.ArgumentParser) -> None:
-        p.add_argument(
-            "--env",
-            default="Pendulum-cont",
-            choices=[*ENV_IDS, *VARIANT_IDS],
-            metavar="ENV",
-            help="env id (see the list below the commands)",
-        )
-        p.add_argument(
-            "--horizon",
-            type=float,
-            default=None,
-            help="problem horizon T in time units (unset: the id's)",
-        )
-        p.add_argument(
-            "--dt",
-            type=float,
-            default=None,
-            help="control interval in time units (unset: the id's)",
-        )
-        p.add_argument(
-            "--substeps",
-            type=int,
-            default=None,
-            help="RK4 substeps per control interval (unset: the id's)",
-        )
-        p.add_argument("--n-states", type=int, default=2000, help="number of test states")
-        p.add_argument("--test-seed", type=int, default=0, help="seed of the test states")
-        p.add_argument("--threads", type=int, default=1, help="torch threads")
-        p.add_argument("--json", default=None, help="also write the result to this JSON file")
-
-    evaluate = sub.add_parser(
-        "evaluate",
-        help="true-dynamics mean J of a trained model on the test states",
-        description=_wrap(
+    algos = ["ppo", "sac", "neuralpmp"]
+    # fmt: off
+    common = [
+        (["--env"], dict(default="Pendulum-cont", choices=[*ENV_IDS, *VARIANT_IDS],
+                         metavar="ENV", help="env id (see the list below the commands)")),
+        (["--horizon"], dict(type=float, help="problem horizon T in time units (unset: the id's)")),
+        (["--dt"], dict(type=float, help="control interval in time units (unset: the id's)")),
+        (["--substeps"], dict(type=int, help="RK4 substeps per interval (unset: the id's)")),
+        (["--n-states"], dict(type=int, default=2000, help="number of test states")),
+        (["--test-seed"], dict(type=int, default=0, help="seed of the test states")),
+        (["--threads"], dict(type=int, default=1, help="torch threads")),
+        (["--json"], dict(help="also write the result to this JSON file")),
+    ]
+    commands = {
+        "evaluate": (_cmd_evaluate, "true-dynamics mean J of a trained model on the test states",
             "Load a model trained by the zoo (the latest run in FOLDER/ALGO/ENV_n/ unless "
             "--exp-id or --model) and roll it out in the true dynamics from the benchmark's "
-            "test states. The env kwargs it was trained with are read from the run's args.yml."
-        ),
-        formatter_class=_HelpFormatter,
-    )
-    common(evaluate)
-    evaluate.add_argument(
-        "--algo",
-        default="ppo",
-        choices=["ppo", "sac", "neuralpmp"],
-        help="algorithm of the saved model",
-    )
-    evaluate.add_argument("-f", "--folder", default="logs", help="the zoo's log folder")
-    evaluate.add_argument(
-        "--exp-id", type=int, default=0, help="run number ENV_n in the log folder (0: the latest)"
-    )
-    evaluate.add_argument(
-        "--load-best",
-        action="store_true",
-        help="load best_model.zip (saved by the zoo's EvalCallback)",
-    )
-    evaluate.add_argument(
-        "--model", default=None, help="path of a saved model (.zip) instead of the log folder"
-    )
-    evaluate.set_defaults(func=_cmd_evaluate)
-
-    oracle = sub.add_parser(
-        "oracle",
-        help="trajectory-optimisation oracle on the test states",
-        description=_wrap(
+            "test states. The env kwargs it was trained with are read from the run's args.yml.",
+            [*common,
+             (["--algo"], dict(default="ppo", choices=algos, help="algorithm of the saved model")),
+             (["-f", "--folder"], dict(default="logs", help="the zoo's log folder")),
+             (["--exp-id"], dict(type=int, default=0, help="run ENV_n in the folder (0: latest)")),
+             (["--load-best"], dict(action="store_true", help="load best_model.zip instead")),
+             (["--model"], dict(help="path of a saved model (.zip) instead of the folder"))]),
+        "oracle": (_cmd_oracle, "trajectory-optimisation oracle on the test states",
             "Direct optimisation of the piecewise-constant controls through the differentiable "
-            "rollout (box-projected, with restarts) from every test state; prints its mean J."
-        ),
-        formatter_class=_HelpFormatter,
-    )
-    common(oracle)
-    oracle.add_argument("--seed", type=int, default=0, help="seed of the random restarts")
-    oracle.add_argument(
-        "--restarts",
-        default=None,
-        help="comma-separated initial guesses (unset: the oracle's)",
-    )
-    oracle.add_argument(
-        "--max-iters",
-        type=int,
-        default=None,
-        help="optimiser iterations per restart (unset: the oracle's)",
-    )
-    oracle.set_defaults(func=_cmd_oracle)
-
-    conf = sub.add_parser(
-        "conf-file",
-        help="print the path of this package's zoo YAML (for --conf-file)",
-        formatter_class=_HelpFormatter,
-    )
-    conf.add_argument(
-        "algo", nargs="?", default="ppo", choices=["ppo", "sac", "neuralpmp"], help="algorithm"
-    )
-    conf.set_defaults(func=_cmd_conf_file)
+            "rollout (box-projected, with restarts) from every test state; prints its mean J.",
+            [*common,
+             (["--seed"], dict(type=int, default=0, help="seed of the random restarts")),
+             (["--restarts"], dict(help="comma-separated initial guesses (unset: the oracle's)")),
+             (["--max-iters"], dict(type=int, help="iterations per restart (unset: default)"))]),
+        "conf-file": (_cmd_conf_file, "print the path of a zoo YAML of this package",
+            "Print the path of this package's zoo YAML (for the zoo's --conf-file).",
+            [(["algo"], dict(nargs="?", default="ppo", choices=algos, help="algorithm"))]),
+    }
+    # fmt: on
+    for name, (func, summary, description, options) in commands.items():
+        cmd = sub.add_parser(
+            name, help=summary, description=_wrap(description), formatter_class=_HelpFormatter
+        )
+        for flags, kwargs in options:
+            cmd.add_argument(*flags, **kwargs)
+        cmd.set_defaults(func=func)
     return parser
 
 

@@ -47,7 +47,6 @@ __all__ = [
     "ALGOS",
     "BASELINE_ALGOS",
     "conf_file",
-    "load_hyperparams",
     "load_sb3",
     "register_neuralpmp",
     "run_zoo_script",
@@ -149,82 +148,6 @@ def _quiet(verbose: int) -> Iterator[None]:
             yield
 
 
-def _manager(
-    algo: str,
-    env_id: str,
-    log_folder: str,
-    *,
-    seed: int,
-    n_timesteps: int = 0,
-    env_kwargs: dict[str, Any] | None = None,
-    overrides: dict[str, Any] | None = None,
-    config: str | None = None,
-    tensorboard_log: str | None = None,
-    eval_freq: int = -1,
-    n_eval_episodes: int = 5,
-    verbose: int = 0,
-    progress_bar: bool = False,
-) -> ExperimentManager:
-    args = argparse.Namespace(
-        algo=algo,
-        env=env_id,
-        seed=seed,
-        n_timesteps=n_timesteps,
-        env_kwargs=env_kwargs or None,
-        hyperparams=overrides,
-        conf_file=config,
-        log_folder=log_folder,
-    )
-    return ExperimentManager(
-        args,
-        algo,
-        env_id,
-        log_folder,
-        tensorboard_log=tensorboard_log or "",
-        n_timesteps=n_timesteps,
-        eval_freq=eval_freq,
-        n_eval_episodes=n_eval_episodes,
-        hyperparams=dict(overrides) if overrides else None,
-        env_kwargs=env_kwargs or None,
-        seed=seed,
-        verbose=verbose,
-        device="cpu",
-        config=config or conf_file(algo),
-        show_progress=progress_bar,
-    )
-
-
-def load_hyperparams(
-    algo: str,
-    env_id: str,
-    observe_time: bool = False,
-    env_kwargs: dict[str, Any] | None = None,
-    config: str | None = None,
-) -> dict[str, Any]:
-    """The YAML entry the zoo uses for ``algo`` on this env, read by the zoo's own loader.
-
-    :param algo: ``"ppo"``, ``"sac"`` or ``"neuralpmp"``.
-    :param env_id, observe_time, env_kwargs: as for :func:`zoo_env_id`.
-    :param config: another zoo YAML (default: :func:`conf_file`).
-    :return: a fresh dict (``n_timesteps``, ``policy``, ..., unprocessed as in the YAML) with
-        ``env_id`` (the registered id) and ``env_kwargs`` (what is passed to the env) added.
-    :raises ValueError: unknown algorithm, env id, or no entry for the id in the YAML.
-    """
-    name = _check_algo(algo)
-    zoo_id, kwargs = zoo_env_id(env_id, observe_time, env_kwargs)
-    with tempfile.TemporaryDirectory() as folder, _quiet(0):
-        manager = _manager(name, zoo_id, folder, seed=0, env_kwargs=kwargs, config=config)
-        try:
-            params, _ = manager.read_hyperparameters()
-        except ValueError as err:
-            raise ValueError(
-                f"no {name} hyperparameters for {zoo_id!r} (from env {env_id!r}, observe_time="
-                f"{observe_time}, env_kwargs={env_kwargs}) in {manager.config}. To fix, add "
-                f"an entry {zoo_id}: to that YAML."
-            ) from err
-    return {**params, "env_id": zoo_id, "env_kwargs": kwargs}
-
-
 def _as_list(callback: Any) -> list[Any]:
     if callback is None:
         return []
@@ -287,43 +210,43 @@ def train_sb3(
             f"total_timesteps must be >= 1 or None (the YAML's n_timesteps); received "
             f"{total_timesteps!r}."
         )
-    params = load_hyperparams(name, env_id, observe_time, env_kwargs, config)
-    zoo_id, kwargs = params.pop("env_id"), params.pop("env_kwargs")
+    zoo_id, kwargs = zoo_env_id(env_id, observe_time, env_kwargs)
+    config = config or conf_file(name)
     set_random_seed(seed)  # as rl_zoo3.train does before building the manager
     with contextlib.ExitStack() as stack:
-        folder = str(log_folder) if log_folder is not None else None
-        if folder is None:
-            folder = stack.enter_context(tempfile.TemporaryDirectory())
+        folder = (
+            str(log_folder) if log_folder else stack.enter_context(tempfile.TemporaryDirectory())
+        )
+        steps = int(total_timesteps or 0)
+        args = argparse.Namespace(  # what the zoo saves as args.yml
+            algo=name, env=zoo_id, seed=seed, n_timesteps=steps, env_kwargs=kwargs or None,
+            hyperparams=overrides, conf_file=config, log_folder=folder,
+        )  # fmt: skip
         with _quiet(verbose):
-            manager = _manager(
-                name,
-                zoo_id,
-                folder,
-                seed=seed,
-                n_timesteps=int(total_timesteps or 0),
-                env_kwargs=kwargs,
-                overrides=overrides,
-                config=config,
-                tensorboard_log=tensorboard_log,
-                eval_freq=eval_freq,
-                n_eval_episodes=n_eval_episodes,
-                verbose=verbose,
-                progress_bar=progress_bar,
-            )
-            model, saved = manager.setup_experiment()  # type: ignore[misc]
-        learn_kwargs: dict[str, Any] = {}
-        if tb_log_name is not None:
-            learn_kwargs["tb_log_name"] = tb_log_name
+            manager = ExperimentManager(
+                args, name, zoo_id, folder, tensorboard_log=tensorboard_log or "",
+                n_timesteps=steps, eval_freq=eval_freq, n_eval_episodes=n_eval_episodes,
+                hyperparams=dict(overrides or {}) or None, env_kwargs=kwargs or None, seed=seed,
+                verbose=verbose, device="cpu", config=config, show_progress=progress_bar,
+            )  # fmt: skip
+            try:
+                model, saved = manager.setup_experiment()  # type: ignore[misc]
+            except ValueError as err:
+                raise ValueError(
+                    f"{err} (env {env_id!r}, observe_time={observe_time}, env_kwargs="
+                    f"{env_kwargs}). To fix, add an entry {zoo_id}: to {config}."
+                ) from err
+        learn_kwargs = {"tb_log_name": tb_log_name} if tb_log_name else {}
         callbacks = [*manager.callbacks, *_as_list(callback)]
         model.learn(manager.n_timesteps, callback=callbacks or None, **learn_kwargs)
-        if log_folder is not None:
+        if log_folder:
             with _quiet(verbose):
                 manager.save_trained_model(model)
     model.pmp_hyperparams = {  # type: ignore[attr-defined]
         **dict(saved),
+        "n_timesteps": manager.n_timesteps,
         "env_id": zoo_id,
         "env_kwargs": kwargs,
-        "n_timesteps": manager.n_timesteps,
     }
     if save_path is not None:
         Path(save_path).parent.mkdir(parents=True, exist_ok=True)
@@ -343,17 +266,6 @@ def load_sb3(algo: str, path: str | Path, env: Any = None) -> BaseAlgorithm:
     return ALGOS[name].load(str(path), env=env, device="cpu")
 
 
-def _option_value(argv: Sequence[str], *names: str) -> str | None:
-    """The value of the first of ``names`` in ``argv`` (``--x v`` or ``--x=v``), else None."""
-    for i, arg in enumerate(argv):
-        for name in names:
-            if arg == name and i + 1 < len(argv):
-                return argv[i + 1]
-            if arg.startswith(name + "="):
-                return arg.split("=", 1)[1]
-    return None
-
-
 def run_zoo_script(script: str, argv: Sequence[str]) -> None:
     """Run the zoo's ``train`` or ``enjoy`` script on ``argv`` with NeuralPMP registered.
 
@@ -370,12 +282,14 @@ def run_zoo_script(script: str, argv: Sequence[str]) -> None:
     if script not in scripts:
         raise ValueError(f"unknown zoo script {script!r}; expected one of {', '.join(scripts)}.")
     args = list(argv)
-    if "--gym-packages" not in args and "-h" not in args and "--help" not in args:
+    pre = argparse.ArgumentParser(add_help=False)
+    for flags in (["--algo"], ["-conf", "--conf-file"], ["--gym-packages"], ["-h", "--help"]):
+        pre.add_argument(*flags, nargs="?", const=True)
+    given, _ = pre.parse_known_args(args)
+    if given.gym_packages is None and given.help is None:
         args += ["--gym-packages", "pmp_agents"]
-    algo = (_option_value(args, "--algo") or "ppo").lower()
-    has_conf = _option_value(args, "-conf", "--conf-file") is not None
-    if script == "train" and not has_conf and algo in BASELINE_ALGOS:
-        args += ["--conf-file", conf_file(algo)]
+    if script == "train" and given.conf_file is None and given.algo in (None, *BASELINE_ALGOS):
+        args += ["--conf-file", conf_file(given.algo or "ppo")]
     old = sys.argv
     sys.argv = [f"rl_zoo3 {script}", *args]
     try:

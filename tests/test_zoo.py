@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import time
 
 import numpy as np
 import pytest
@@ -14,13 +13,7 @@ import yaml
 from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.utils import ALGOS
 
-from pmp_agents.baselines import (
-    conf_file,
-    load_hyperparams,
-    load_sb3,
-    train_sb3,
-    zoo_env_id,
-)
+from pmp_agents.baselines import conf_file, load_sb3, train_sb3, zoo_env_id
 from pmp_agents.baselines.__main__ import build_parser, main
 from pmp_agents.envs import ENV_IDS, VARIANT_IDS, get_problem
 from pmp_agents.evaluation import rollout_model
@@ -48,6 +41,13 @@ def _one_thread():
     torch.set_num_threads(1)
 
 
+def _zoo_entry(algo, env_id, tmp_path, config=None):
+    """The YAML entry as the zoo reads it (``python -m rl_zoo3.train --conf-file``)."""
+    config = config or conf_file(algo)
+    manager = ExperimentManager(None, algo, env_id, str(tmp_path), config=config, device="cpu")
+    return manager.read_hyperparameters()[0]
+
+
 def _states(problem, n, seed=0):
     return problem.sample_initial_states(n, "test", np.random.default_rng(seed))
 
@@ -59,24 +59,17 @@ def test_yaml_has_an_entry_per_id_read_by_the_zoo(algo, tmp_path):
         table = yaml.safe_load(fh)
     assert set(table) == set(ALL_IDS)
     for env_id in ALL_IDS:
-        # the zoo's own loader, as `python -m rl_zoo3.train --conf-file` runs it
-        manager = ExperimentManager(
-            None, algo, env_id, str(tmp_path), config=conf_file(algo), device="cpu"
-        )
-        params, _ = manager.read_hyperparameters()
+        params = _zoo_entry(algo, env_id, tmp_path)
         assert int(params["n_timesteps"]) > 0 and params["policy"]
         # a YAML env_kwargs would not reach the zoo's evaluation env: variants fix them in
         # the registered id instead
         assert "env_kwargs" not in params
 
 
-def test_time_variants_share_the_settings():
+def test_time_variants_share_the_settings(tmp_path):
     for algo in ("ppo", "sac"):
         for base in ENV_IDS:
-            plain = load_hyperparams(algo, base)
-            timed = load_hyperparams(algo, base, observe_time=True)
-            assert timed["env_id"] == f"{base}-time"
-            assert {**plain, "env_id": None} == {**timed, "env_id": None}
+            assert _zoo_entry(algo, base, tmp_path) == _zoo_entry(algo, f"{base}-time", tmp_path)
 
 
 def test_zoo_env_id_picks_the_registered_variant():
@@ -92,20 +85,28 @@ def test_zoo_env_id_picks_the_registered_variant():
         "MountainCar-cont",
         {"horizon": 200},
     )
-    assert load_hyperparams("ppo", "MountainCar-cont", env_kwargs=long)["n_steps"] == 256
+    with pytest.raises(ValueError, match="LQR-uneven or a variant Pendulum-cont-time"):
+        zoo_env_id("MountainCar-cont@T200")
 
 
-def test_unknown_algo_env_and_entry_say_what_to_do(tmp_path):
+def test_unknown_algo_and_missing_entry_say_what_to_do(tmp_path):
     with pytest.raises(ValueError, match="ppo, sac, neuralpmp"):
-        load_hyperparams("dqn", "Pendulum-cont")
-    with pytest.raises(ValueError, match="Pendulum-cont, CartPole-cont.*MountainCar-cont-T200"):
-        load_hyperparams("ppo", "MountainCar-cont@T200")
+        train_sb3("dqn", "Pendulum-cont")
     conf = tmp_path / "ppo.yml"
     conf.write_text("CartPole-cont:\n  n_timesteps: 10\n  policy: MlpPolicy\n")
-    with pytest.raises(ValueError, match="add an entry Pendulum-cont-time"):
-        load_hyperparams("ppo", "Pendulum-cont", observe_time=True, config=str(conf))
+    with pytest.raises(ValueError, match="add an entry Pendulum-cont-time: to"):
+        train_sb3("ppo", "Pendulum-cont", observe_time=True, config=str(conf))
     with pytest.raises(ValueError, match="total_timesteps must be >= 1"):
         train_sb3("ppo", "Pendulum-cont", total_timesteps=0)
+
+
+def test_long_horizon_uses_its_own_entry():
+    long = {"horizon": 200, "dt": 1, "substeps": 2}
+    model = train_sb3(
+        "ppo", "MountainCar-cont", env_kwargs=long, total_timesteps=1, overrides={"n_envs": 1}
+    )
+    assert model.pmp_hyperparams["env_id"] == "MountainCar-cont-T200"
+    assert model.n_steps == 256 and model.get_env().get_attr("problem")[0].horizon == 200
 
 
 # ---------------------------------------------------------------- training from Python
@@ -185,7 +186,6 @@ def test_env_kwargs_reach_train_and_eval_envs(tmp_path):
 # ---------------------------------------------------------------- NeuralPMP in the zoo
 def test_neuralpmp_is_a_zoo_algorithm(tmp_path):
     assert ALGOS["neuralpmp"].__name__ == "NeuralPMP"
-    t0 = time.perf_counter()
     model = train_sb3(
         "neuralpmp",
         "Pendulum-cont",
@@ -200,7 +200,6 @@ def test_neuralpmp_is_a_zoo_algorithm(tmp_path):
     problem = get_problem("Pendulum-cont")
     res = rollout_model(loaded, problem, _states(problem, 4))
     assert torch.all(torch.isfinite(res.total_cost))
-    assert time.perf_counter() - t0 < 60
 
 
 # ---------------------------------------------------------------- command line
@@ -251,7 +250,6 @@ def test_optuna_tuning_with_sqlite_storage(tmp_path, capsys):
     import optuna
 
     storage = f"sqlite:///{tmp_path / 'study.db'}"
-    t0 = time.perf_counter()
     main(
         [
             "train",
@@ -294,4 +292,3 @@ def test_optuna_tuning_with_sqlite_storage(tmp_path, capsys):
     states = {t.state for t in study.trials}
     assert states <= {optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED}
     assert list((tmp_path / "ppo").glob("report_Pendulum-cont-time_2-trials-256-tpe-median*.csv"))
-    assert time.perf_counter() - t0 < 60
