@@ -16,6 +16,9 @@ and evaluates; this module only adds what it lacks:
 
 The YAML files are ``hyperparams/{ppo,sac,neuralpmp}.yml`` in this package (zoo format,
 one entry per Gymnasium id); :func:`conf_file` gives their path for ``--conf-file``.
+Importing this module imports ``rl_zoo3``, which replaces ``gymnasium.wrappers.TimeLimit``
+by its own subclass (``rl_zoo3/gym_patches.py``); the envs of this package have no time
+limit wrapper (they end themselves at ``T``), so they are not affected.
 
 Typical use::
 

@@ -202,6 +202,17 @@ def test_neuralpmp_is_a_zoo_algorithm(tmp_path):
     assert torch.all(torch.isfinite(res.total_cost))
 
 
+def test_neuralpmp_from_the_cli_with_a_yaml_budget(tmp_path, capsys):
+    conf = tmp_path / "neuralpmp.yml"
+    entry = {"n_timesteps": 2000, "policy": "HamiltonianPolicy", **TINY_NEURALPMP}
+    conf.write_text(yaml.safe_dump({"Pendulum-cont": entry}))
+    common = ["--algo", "neuralpmp", "--env", "Pendulum-cont", "-f", str(tmp_path)]
+    main(["train", *common, "--conf-file", str(conf), "--seed", "0", "--eval-freq", "-1"])
+    assert (tmp_path / "neuralpmp" / "Pendulum-cont_1" / "Pendulum-cont.zip").exists()
+    assert main(["evaluate", *common, "--n-states", "8"]) == 0
+    assert "neuralpmp Pendulum-cont" in capsys.readouterr().out.splitlines()[-1]
+
+
 # ---------------------------------------------------------------- command line
 _SPHINX = re.compile(r":(func|class|mod|meth|data|attr|param|return|raises):|``")
 
