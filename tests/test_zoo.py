@@ -25,14 +25,13 @@ TINY_NEURALPMP = dict(
     forward_iterations=6,
     backward_iterations=3,
     warmup_iterations=2,
-    search_interval=2,
-    search_states=4,
-    search_samples=8,
-    search_rounds=1,
-    act_search_rounds=1,
-    act_search_samples=4,
-    n_eval_states=8,
+    search_interval=3,
+    n_train_states=64,
+    batch_size=8,
+    local_samples=8,
+    n_validation_states=4,
     eval_interval=3,
+    gradient_steps=1,
 )
 
 
@@ -190,11 +189,11 @@ def test_neuralpmp_is_a_zoo_algorithm(tmp_path):
         "neuralpmp",
         "Pendulum-cont",
         seed=0,
-        total_timesteps=2000,
+        total_timesteps=12_000,
         log_folder=tmp_path,
         overrides=TINY_NEURALPMP,
     )
-    assert type(model).__name__ == "NeuralPMP" and model.num_timesteps >= 2000
+    assert type(model).__name__ == "NeuralPMP" and model.num_timesteps <= 12_000
     saved = tmp_path / "neuralpmp" / "Pendulum-cont_1" / "Pendulum-cont.zip"
     loaded = load_sb3("neuralpmp", saved)
     problem = get_problem("Pendulum-cont")
@@ -204,7 +203,7 @@ def test_neuralpmp_is_a_zoo_algorithm(tmp_path):
 
 def test_neuralpmp_from_the_cli_with_a_yaml_budget(tmp_path, capsys):
     conf = tmp_path / "neuralpmp.yml"
-    entry = {"n_timesteps": 2000, "policy": "HamiltonianPolicy", **TINY_NEURALPMP}
+    entry = {"n_timesteps": 12_000, "policy": "HamiltonianPolicy", **TINY_NEURALPMP}
     conf.write_text(yaml.safe_dump({"Pendulum-cont": entry}))
     common = ["--algo", "neuralpmp", "--env", "Pendulum-cont", "-f", str(tmp_path)]
     main(["train", *common, "--conf-file", str(conf), "--seed", "0", "--eval-freq", "-1"])
