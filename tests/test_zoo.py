@@ -56,8 +56,10 @@ def _states(problem, n, seed=0):
 def test_yaml_has_an_entry_per_id_read_by_the_zoo(algo, tmp_path):
     with open(conf_file(algo)) as fh:
         table = yaml.safe_load(fh)
-    assert set(table) == set(ALL_IDS)
-    for env_id in ALL_IDS:
+    # NeuralPMP needs a quadratic control weight: LQR-uneven (r = 0) is DiscretePMP's
+    ids = [i for i in ALL_IDS if algo != "neuralpmp" or not i.startswith("LQR")]
+    assert set(table) == set(ids)
+    for env_id in ids:
         params = _zoo_entry(algo, env_id, tmp_path)
         assert int(params["n_timesteps"]) > 0 and params["policy"]
         # a YAML env_kwargs would not reach the zoo's evaluation env: variants fix them in
