@@ -1,20 +1,28 @@
-"""NeuralPMP speed: wall time per phase (paper settings) and RK4 vs torchdiffeq.
+"""NeuralPMP speed: ``learn()`` wall time as shipped and with torch's own threads, on an
+idle machine and beside a CPU-bound process; RK4 vs torchdiffeq flows.
 
-    python -m pmp_agents.benchmark.neural_pmp_speed                 # Pendulum, 1 and 2 threads
-    python -m pmp_agents.benchmark.neural_pmp_speed --env CartPole-cont --threads 1
+    python -m pmp_agents.benchmark.neural_pmp_speed                 # Pendulum, ours
+    python -m pmp_agents.benchmark.neural_pmp_speed --busy          # also with a busy core
 
-Prints, per preset and thread count, the wall time of phase 1 (Forward) and phase 2
-(Backward) of ``learn()`` with the paper settings, and the time of one differentiable flow
-(batch 32 over the env's 21-point grid, forward + backward, the paper's MLP ``h``) with
-fixed-step RK4 and direct backprop vs ``odeint`` / ``odeint_adjoint`` (torchdiffeq).
+``learn()`` and ``predict()`` run with one torch thread and restore the caller's setting
+(:func:`pmp_agents._sb3_common.one_thread`). Rows: ``shipped`` (the default call, torch's
+default thread count outside), ``torch threads`` (the guard disabled: torch uses its default
+``torch.get_num_threads()`` threads inside, the previous behaviour) and ``1 thread``
+(``torch.set_num_threads(1)`` and no guard, the reference). ``--busy`` repeats each row with
+a CPU-bound process (a Python busy loop) running beside it. Also the time of one
+differentiable flow (batch 32, the env's grid, the paper's MLP ``h``) with fixed-step RK4 vs
+``odeint`` / ``odeint_adjoint`` (torchdiffeq).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import multiprocessing
 import os
 import time
+from unittest import mock
 
 import numpy as np
 import torch
@@ -24,15 +32,47 @@ from pmp_agents.nets import HamiltonianNet
 from pmp_agents.neural_pmp import NeuralPMP
 
 
-def time_phases(env_id: str, preset: str, threads: int, seed: int = 0) -> dict[str, float]:
-    torch.set_num_threads(threads)
-    model = NeuralPMP(env_id, preset=preset, seed=seed)
-    t0 = time.perf_counter()
-    model.learn(phase="forward")
-    t1 = time.perf_counter()
-    model.learn(phase="backward", reset_num_timesteps=False)
-    t2 = time.perf_counter()
-    return {"forward_s": t1 - t0, "backward_s": t2 - t1, "total_s": t2 - t0}
+def _spin(stop) -> None:  # a CPU-bound process: the "other job" of a busy laptop
+    x = 0
+    while not stop.is_set():
+        x = (x * 31 + 7) % 1_000_003
+
+
+@contextlib.contextmanager
+def _busy(enabled: bool):
+    if not enabled:
+        yield
+        return
+    stop = multiprocessing.Event()
+    proc = multiprocessing.Process(target=_spin, args=(stop,), daemon=True)
+    proc.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        proc.join(timeout=5)
+
+
+def time_learn(env_id: str, preset: str, row: str, busy: bool, seed: int = 0) -> dict:
+    """Wall time of ``learn()`` (both phases) in one ``row`` (see the module docstring)."""
+    default_threads = torch.get_num_threads()
+    guard = contextlib.nullcontext if row != "shipped" else None
+    if row == "1 thread":
+        torch.set_num_threads(1)
+    patch = (
+        mock.patch("pmp_agents._sb3_common.one_thread", guard)
+        if guard is not None
+        else contextlib.nullcontext()
+    )
+    try:
+        with patch, _busy(busy):
+            model = NeuralPMP(env_id, preset=preset, seed=seed)
+            t0 = time.perf_counter()
+            model.learn()
+            wall = time.perf_counter() - t0
+    finally:
+        torch.set_num_threads(default_threads)
+    return {"learn_s": wall, "threads_outside": default_threads, "busy": busy}
 
 
 def time_flow_solvers(env_id: str, repeats: int = 5) -> dict[str, float]:
@@ -65,31 +105,38 @@ def time_flow_solvers(env_id: str, repeats: int = 5) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m pmp_agents.benchmark.neural_pmp_speed",
+        description="NeuralPMP learn() wall time: shipped / torch threads / 1 thread, idle and "
+        "beside a busy core; RK4 vs torchdiffeq flows.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     parser.add_argument("--env", default="Pendulum-cont")
-    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--presets", nargs="+", default=["ours", "paper"])
+    parser.add_argument("--presets", nargs="+", default=["ours"])
+    parser.add_argument(
+        "--rows", nargs="+", default=["shipped", "torch threads", "1 thread"], help="see above"
+    )
+    parser.add_argument("--busy", action="store_true", help="also with a CPU-bound process")
+    parser.add_argument("--no-flows", action="store_true", help="skip the flow-solver timing")
     parser.add_argument("--json", default=None, help="write the numbers to this JSON file")
     args = parser.parse_args(argv)
-    result: dict = {"env": args.env, "load_avg": os.getloadavg(), "phases": {}, "flows": {}}
+    result: dict = {"env": args.env, "load_avg_start": os.getloadavg(), "learn": {}, "flows": {}}
     for preset in args.presets:
-        for threads in args.threads:
-            res = time_phases(args.env, preset, threads)
-            result["phases"][f"{preset}/threads={threads}"] = res
-            print(
-                f"{args.env} {preset:5s} threads={threads}: phase 1 {res['forward_s']:.1f} s, "
-                f"phase 2 {res['backward_s']:.1f} s, total {res['total_s']:.1f} s",
-                flush=True,
-            )
-    flows = time_flow_solvers(args.env)
-    result["flows"] = flows
-    base = flows["rk4 (direct backprop, analytic ∇h)"]
-    print("one differentiable flow, batch 32, 21 nodes (forward + backward):")
-    for name, sec in flows.items():
-        print(f"  {name:38s} {1000 * sec:8.1f} ms  ({sec / base:5.1f}x rk4)")
-    adj = flows["odeint_adjoint dopri5"]
-    print(f"ratio RK4 : odeint_adjoint(dopri5) = 1 : {adj / base:.1f}")
-    print(f"load average during the run: {result['load_avg']}")
+        for busy in [False, True] if args.busy else [False]:
+            for row in args.rows:
+                res = time_learn(args.env, preset, row, busy)
+                key = f"{preset} / {row} / {'busy' if busy else 'idle'}"
+                result["learn"][key] = res
+                print(f"{args.env} {key}: learn() {res['learn_s']:.1f} s", flush=True)
+    if not args.no_flows:
+        flows = time_flow_solvers(args.env)
+        result["flows"] = flows
+        base = flows["rk4 (direct backprop, analytic ∇h)"]
+        print("one differentiable flow, batch 32, 21 nodes (forward + backward):")
+        for name, sec in flows.items():
+            print(f"  {name:38s} {1000 * sec:8.1f} ms  ({sec / base:5.1f}x rk4)")
+    result["load_avg_end"] = os.getloadavg()
+    print(f"load average: start {result['load_avg_start']}, end {result['load_avg_end']}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(result, fh, indent=2)

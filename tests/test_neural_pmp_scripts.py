@@ -1,0 +1,55 @@
+"""The NeuralPMP measurement scripts run end to end on tiny settings."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import torch
+
+from pmp_agents.benchmark import neural_pmp_ablation, neural_pmp_budget, neural_pmp_speed
+from tests.test_neural_pmp import TINY
+
+TINY_NO_SEED = {k: v for k, v in TINY.items() if k != "seed"}
+
+
+def test_budget_script_reports_validation_and_test_gaps():
+    records = neural_pmp_budget.run(
+        "Pendulum-cont", [0], [None], n_val=6, n_test=6, val_seed=12345, test_seed=0,
+        overrides=TINY_NO_SEED,
+    )  # fmt: skip
+    (rec,) = records
+    assert rec["counts"]["total"] > 0 and rec["counts"]["jacobians"] == 0
+    assert np.isfinite(rec["gap_val"]) and np.isfinite(rec["gap_test"])
+    assert rec["oracle_val"] <= rec["J_val"] * (1 + 1e-6)
+    assert "| Pendulum-cont | default |" in neural_pmp_budget.summary(records)
+
+
+def test_speed_rows_control_the_threads(monkeypatch):
+    seen = []
+
+    class Probe(neural_pmp_speed.NeuralPMP):
+        def _learn(self, *args, **kwargs):
+            seen.append(torch.get_num_threads())
+            return super()._learn(*args, **kwargs)
+
+    tiny = dict(TINY_NO_SEED, forward_iterations=1, warmup_iterations=1, backward_iterations=1)
+    monkeypatch.setattr(neural_pmp_speed, "NeuralPMP", functools.partial(Probe, **tiny))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        for row in ("shipped", "torch threads", "1 thread"):
+            res = neural_pmp_speed.time_learn("Pendulum-cont", "ours", row, busy=False)
+            assert res["learn_s"] > 0 and torch.get_num_threads() == 2  # restored
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [1, 2, 1]
+
+
+def test_ablation_row_and_markdown():
+    q0 = torch.zeros(3, 2, dtype=torch.float64) + 0.01
+    row = neural_pmp_ablation.run_row("Pendulum-cont", TINY_NO_SEED, q0, seed=0)
+    assert set(row["J"]) == set(neural_pmp_ablation.CONTROL_MODES)
+    results = {"oracle": {"Pendulum-cont": 1.0}, "envs": {"Pendulum-cont": {"ours": [row]}}}
+    text = neural_pmp_ablation.markdown(results)
+    assert "### Pendulum-cont" in text and "ours (values)" in text
