@@ -8,12 +8,10 @@ from __future__ import annotations
 
 import copy
 import io
-import json
 import math
 import pathlib
 import time
 import warnings
-import zipfile
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -22,6 +20,13 @@ import torch
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.type_aliases import MaybeCallback
 
+from pmp_agents._checkpoint import (
+    FORMAT_KEY,
+    FORMAT_VERSION,
+    check_compatible,
+    problem_spec,
+    validate_zip,
+)
 from pmp_agents._sb3_common import (
     REQUIRED_PROBLEM_MEMBERS,
     advance_timesteps,
@@ -44,14 +49,8 @@ __all__ = ["NeuralPMP", "PRESETS", "REQUIRED_PROBLEM_MEMBERS"]
 SelfNeuralPMP = TypeVar("SelfNeuralPMP", bound="NeuralPMP")
 
 _PHASES = ("forward", "backward", "both")
-_FORMAT_KEY = "neural_pmp_format"
-_FORMAT_VERSION = 2
 #: seed offsets of the learner's own state draws (never the benchmark's test seed)
 _VALIDATION_SEED_OFFSET = 7919
-
-
-def _problem_spec(problem: ControlProblem) -> dict[str, Any]:
-    return {"spec_id": problem.spec_id, "config": dict(problem.config())}
 
 
 class NeuralPMP(BaseAlgorithm):
@@ -204,12 +203,12 @@ class NeuralPMP(BaseAlgorithm):
                 "To fix, pass policy='HamiltonianPolicy'."
             )
         self.algorithm_name = "NeuralPMP"
-        setattr(self, _FORMAT_KEY, _FORMAT_VERSION)
+        setattr(self, FORMAT_KEY, FORMAT_VERSION)
         self._counts = AccessCounts()
         self._completed: list[str] = []
         self._iterations = {"forward": 0, "backward": 0}
         self.problem_spec = (
-            _problem_spec(self._env_problem) if self._env_problem is not None else None
+            problem_spec(self._env_problem) if self._env_problem is not None else None
         )
         if _init_setup_model:
             self._setup_model()
@@ -276,9 +275,9 @@ class NeuralPMP(BaseAlgorithm):
             raise ValueError("NeuralPMP needs an env (or a saved model's problem spec).")
         if env_problem is not None:
             if self.problem_spec is not None:
-                self._check_compatible(self.problem_spec, _problem_spec(env_problem))
+                check_compatible(self.problem_spec, problem_spec(env_problem))
             self._problem = env_problem
-            self.problem_spec = self.problem_spec or _problem_spec(env_problem)
+            self.problem_spec = self.problem_spec or problem_spec(env_problem)
         else:
             spec = self.problem_spec
             self._problem = resolve_problem(spec["spec_id"], **spec["config"])
@@ -356,25 +355,9 @@ class NeuralPMP(BaseAlgorithm):
             int(getattr(self._problem, "substeps", 1) or 1),
         )
 
-    @staticmethod
-    def _check_compatible(saved: dict[str, Any], given: dict[str, Any]) -> None:
-        if saved["spec_id"] != given["spec_id"]:
-            raise ValueError(
-                f"this model was trained on {saved['spec_id']} but the env's problem is "
-                f"{given['spec_id']}. To fix, pass an env of the same problem."
-            )
-        for key in ("horizon", "dt"):
-            a, b = saved["config"].get(key), given["config"].get(key)
-            if a is not None and b is not None and abs(float(a) - float(b)) > 1e-12:
-                raise ValueError(
-                    f"this model was trained with {key}={a} but the env has {key}={b}; a "
-                    "NeuralPMP model is tied to its (T, dt) time grid. To fix, make the env with "
-                    f"{key}={a} (gymnasium.make(id, horizon=..., dt=...)) or train a new model."
-                )
-
     def set_env(self, env: Any, force_reset: bool = True) -> None:
         problem = problem_of_env(env, "NeuralPMP")
-        self._check_compatible(self.problem_spec, _problem_spec(problem))
+        check_compatible(self.problem_spec, problem_spec(problem))
         super().set_env(env, force_reset)
         self._env_problem = self._problem = problem
         self._access = SystemAccess(problem, self.config.access, self._counts)
@@ -744,61 +727,12 @@ class NeuralPMP(BaseAlgorithm):
             another algorithm or by pmp-agents 0.1), or an env with another problem or
             ``(T, dt)``.
         """
-        data = _validate_zip(path)
         if isinstance(env, str):
             env = gym.make(env)
-        if env is not None and isinstance(data.get("problem_spec"), dict):
-            cls._check_compatible(
-                data["problem_spec"], _problem_spec(problem_of_env(env, "NeuralPMP"))
-            )
+        saved = validate_zip(path).get("problem_spec")
+        if env is not None and isinstance(saved, dict):
+            check_compatible(saved, problem_spec(problem_of_env(env, "NeuralPMP")))
         return super().load(
             path, env=env, device=device, custom_objects=custom_objects,
             print_system_info=print_system_info, force_reset=force_reset, **kwargs,
         )  # fmt: skip
-
-
-def _validate_zip(path: Any) -> dict[str, Any]:
-    where = path if isinstance(path, (str, pathlib.Path)) else "<buffer>"
-    if isinstance(path, (str, pathlib.Path)):
-        p = pathlib.Path(path)
-        if not p.exists() and p.with_suffix(".zip").exists():
-            p = p.with_suffix(".zip")
-        if not p.exists():
-            raise FileNotFoundError(f"no model file at {where!s}.")
-        source: Any = p
-    else:
-        source = path
-    try:
-        with zipfile.ZipFile(source) as archive:
-            names = archive.namelist()
-            if "data" not in names:
-                raise ValueError(
-                    f"{where!s} is a zip but not an SB3 model (no 'data' entry; entries: "
-                    f"{names[:5]})."
-                )
-            data = json.loads(archive.read("data").decode("utf-8"))
-    except zipfile.BadZipFile as err:
-        raise ValueError(
-            f"{where!s} is not a valid zip file (corrupted or not a saved model): {err}. To fix, "
-            "pass a file written by NeuralPMP.save."
-        ) from err
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{where!s}: the model's 'data' entry is corrupted ({err}).") from err
-    finally:
-        if isinstance(path, io.BufferedIOBase):
-            path.seek(0)
-    if data.get(_FORMAT_KEY) is None or data.get("algorithm_name") != "NeuralPMP":
-        policy = data.get("policy_class", {})
-        name = policy.get("__module__", "?") if isinstance(policy, dict) else "?"
-        raise ValueError(
-            f"{where!s} was not saved by NeuralPMP (its policy comes from {name}); load it with "
-            "the algorithm that saved it."
-        )
-    if data[_FORMAT_KEY] != _FORMAT_VERSION:
-        raise ValueError(
-            f"{where!s} was saved by pmp-agents 0.1 (NeuralPMP format {data[_FORMAT_KEY]}); this "
-            f"version reads format {_FORMAT_VERSION}. Format 1 models acted with the true f_u "
-            "and had other nets (time-conditioned adjoint, no learned input gain), so they cannot "
-            "be converted. To fix, retrain with this version (or load it with pmp-agents 0.1)."
-        )
-    return data
