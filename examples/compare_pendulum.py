@@ -13,9 +13,10 @@ constant controls of each state directly: its J is the physical limit, and the "
 is every row's distance from it.
 
 Each learner trains with its tuned setting (NeuralPMP's defaults, the PPO/SAC YAML files of
-``pmp_agents.baselines``; ``--budget N`` gives every learner N env queries instead), in two
-worker processes. This is ``python -m pmp_agents.benchmark --env Pendulum-cont --models
-zero,neuralpmp,ppo_time,sac_time,oracle --jobs 2``; see ``docs/benchmarks.md`` for the full
+``pmp_agents.baselines``; ``--budget N`` gives every learner N counted evaluations of the
+dynamics instead), one seed, as Ray Tune trials on a local Ray cluster (one CPU each). This
+is ``python -m pmp_agents.benchmark --env Pendulum-cont --models
+zero,neuralpmp,ppo_time,sac_time,oracle --seeds 0``; see ``docs/benchmarks.md`` for the full
 benchmark (all rows, including the Random Hamiltonian and the paper-faithful preset).
 """
 
@@ -26,7 +27,8 @@ import sys
 
 import torch
 
-from pmp_agents.benchmark.harness import BenchmarkConfig, run_benchmark
+from pmp_agents.benchmark.config import BenchmarkConfig
+from pmp_agents.benchmark.grid import run_benchmark
 from pmp_agents.benchmark.report import learned_flow_table, true_dynamics_table
 
 ROWS = ["zero", "neuralpmp", "ppo_time", "sac_time", "oracle"]
@@ -39,13 +41,12 @@ def run(argv: list[str] | None = None):
         "--budget",
         type=int,
         default=None,
-        help="env queries per learner (default: each learner's tuned setting).",
+        help="f evaluations per learner (default: each learner's tuned setting).",
     )
     parser.add_argument("--n-test", type=int, default=2000, help="test states.")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="results/compare_pendulum")
     parser.add_argument("--quick", action="store_true", help="tiny budgets, 200 states.")
-    parser.add_argument("--jobs", type=int, default=2, help="parallel worker processes.")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -58,7 +59,6 @@ def run(argv: list[str] | None = None):
         quick=args.quick,
         out=args.out,
         save_models=False,
-        jobs=args.jobs,
     )
     results = run_benchmark(
         config,

@@ -12,20 +12,15 @@ import numpy as np
 import pytest
 import torch
 
-from pmp_agents.benchmark import harness
+from pmp_agents.benchmark import config as bconfig
+from pmp_agents.benchmark import learners as blearners
+from pmp_agents.benchmark import run as brun
 from pmp_agents.benchmark.__main__ import main
-from pmp_agents.benchmark.harness import (
-    BenchmarkConfig,
-    BenchmarkResults,
-    EnvSpec,
-    ModelSpec,
-    RowOutcome,
-    load_results,
-    parse_models,
-    register_model,
-    run_benchmark,
-)
+from pmp_agents.benchmark.config import BenchmarkConfig, EnvSpec, ModelSpec, parse_models
+from pmp_agents.benchmark.grid import run_benchmark
 from pmp_agents.benchmark.report import render_markdown
+from pmp_agents.benchmark.results import BenchmarkResults, RowOutcome, load_results
+from pmp_agents.benchmark.run import register_model
 from pmp_agents.envs import get_problem, rollout
 
 
@@ -70,7 +65,7 @@ def _zero_runner(ctx, keys):
         ctx.q0.shape[0], ctx.problem.num_steps, ctx.problem.control_dim, dtype=ctx.q0.dtype
     )
     roll = rollout(ctx.problem, ctx.q0, controls=u)
-    return [RowOutcome.from_rollout(keys[0], roll, env_queries=0)]
+    return [RowOutcome.from_rollout(keys[0], roll, f_evals=0)]
 
 
 def _best_constant_runner(ctx, keys):
@@ -90,16 +85,17 @@ def _broken_runner(ctx, keys):
 @pytest.fixture
 def standins(monkeypatch):
     """Stand-in zero/oracle/broken rows and the fake Hamiltonian model."""
-    monkeypatch.setattr(harness, "MODELS", dict(harness.MODELS))
-    monkeypatch.setattr(harness, "FAMILIES", dict(harness.FAMILIES))
-    monkeypatch.setattr(harness, "_neuralpmp_cls", lambda: FakeHamiltonianModel)
+    saved_models, saved_families = dict(bconfig.MODELS), dict(brun.FAMILIES)
+    monkeypatch.setattr(blearners, "_neuralpmp_cls", lambda: FakeHamiltonianModel)
     register_model(ModelSpec("test_zero", "Stand-in zero", "test_zero", seeded=False), _zero_runner)
     register_model(ModelSpec("test_broken", "Stand-in broken", "test_broken"), _broken_runner)
-    harness.FAMILIES["oracle"] = _best_constant_runner
-    # the report module imported MODELS by name: keep it in sync
-    import pmp_agents.benchmark.report as report
-
-    monkeypatch.setattr(report, "MODELS", harness.MODELS)
+    brun.FAMILIES["oracle"] = _best_constant_runner
+    yield
+    # the registry dicts are shared by every module that imported them: restore in place
+    bconfig.MODELS.clear()
+    bconfig.MODELS.update(saved_models)
+    brun.FAMILIES.clear()
+    brun.FAMILIES.update(saved_families)
 
 
 def _config(tmp_path, models, **kw):
@@ -112,6 +108,12 @@ def _config(tmp_path, models, **kw):
         out=str(tmp_path / "out"),
         verbose=False,
         tensorboard=False,
+        engine="inline",
+        seeds=[0],
+        curve_budgets=[50, 100],
+        n_curve=8,
+        matched_budget=None,
+        max_failures=0,
     )
     base.update(kw)
     return BenchmarkConfig(**base)
@@ -144,7 +146,7 @@ def test_rows_metrics_gap_and_failure(tmp_path, standins):
     j0, js = zero.mean_total_cost, oracle.mean_total_cost
     assert zero.optimality_gap == pytest.approx(j0 / js - 1) and oracle.optimality_gap == 0.0
     # learned flow only for Hamiltonian rows; shared by the modes of one model
-    assert zero.learned_flow is None and oracle.env_queries is None
+    assert zero.learned_flow is None and oracle.f_evals is None
     full = rows["NeuralPMP [open_loop]"]
     flow_qT = FakeHamiltonianModel.learned_flow(
         type("M", (), {"gain": 2.0, "problem": problem})(), q0
@@ -152,10 +154,14 @@ def test_rows_metrics_gap_and_failure(tmp_path, standins):
     expected = float(problem.eval_cost(flow_qT).mean())
     assert full.learned_flow["eval_cost"].mean[-1] == pytest.approx(expected)
     assert rows["NeuralPMP [costate_feedback (default)]"].learned_flow == full.learned_flow
-    # phase 1 and the full model come from one training; env queries = phase-1 queries
-    assert rows["NeuralPMP-phase1 [open_loop]"].env_queries == 100
-    assert full.env_queries == 100 and full.extra["completed_phases"] == ["forward", "backward"]
-    assert rows["Random Hamiltonian [open_loop]"].env_queries == 0
+    # phase 1 and the full model come from one training; f evals = model.num_timesteps
+    assert rows["NeuralPMP-phase1 [open_loop]"].f_evals == 100
+    assert full.f_evals == 200 and full.extra["completed_phases"] == ["forward", "backward"]
+    assert rows["Random Hamiltonian [open_loop]"].f_evals == 0
+    # the curve: on the default mode's row, at the grid points the count crossed
+    default = rows["NeuralPMP [costate_feedback (default)]"]
+    assert default.curve["budget"] == [50, 100] and full.curve is None
+    assert default.curve["f_evals"] == [100, 100] and len(default.curve["J"]) == 2
     md = render_markdown(res)
     assert "FAILED: ImportError: stand-in row that is not available yet" in md
     assert "**Learned flow**" in md and "paper Table 1" in md
@@ -169,7 +175,7 @@ def test_results_json_round_trip(tmp_path, standins):
     res = run_benchmark(cfg, write=False)
     path = res.save(tmp_path / "r.json")
     raw = json.loads(path.read_text())
-    assert raw["schema"] == "pmp-agents-benchmark/1"
+    assert raw["schema"] == "pmp-agents-benchmark/2"
     assert raw["protocol"]["n_test_states"] == 40 and raw["protocol"]["seeds"] == [0, 1]
     assert raw["versions"]["torch"] and raw["versions"]["numpy"] == np.__version__
     back = load_results(path)
@@ -206,6 +212,8 @@ def test_cli_writes_all_outputs_and_regenerates(tmp_path, standins, capsys):
         "--docs",
         str(docs),
         "--quiet",
+        "--engine",
+        "inline",
     ]
     assert main(argv) == 0
     for name in ("results.json", "results.md", "Pendulum-cont.png"):
@@ -215,8 +223,9 @@ def test_cli_writes_all_outputs_and_regenerates(tmp_path, standins, capsys):
     text = docs.read_text()
     assert "Why the two metrics differ" in text and "benchmarks/Pendulum-cont.png" in text
     res = load_results(out / "results.json")
-    assert res.config.quick and res.config.n_test == 30 and res.config.budget == 1000
-    assert res.command[-1] == "--quiet"
+    assert res.config.quick and res.config.n_test == 30 and res.config.budget == 4000
+    assert res.config.seeds == [0] and res.config.engine == "inline"
+    assert res.command[-3:] == ["--quiet", "--engine", "inline"]
     # regenerating from the JSON rewrites the same tables without running anything
     (out / "results.md").unlink()
     assert main(["--from-json", str(out / "results.json")]) == 0
@@ -236,7 +245,7 @@ def test_env_spec_and_model_parsing():
         EnvSpec.parse("Pendulum-cont:gravity=3")
     assert parse_models("sb3") == ["ppo", "ppo_time", "sac", "sac_time"]
     assert parse_models(["oracle,zero"]) == ["zero", "oracle"]  # registry order
-    assert len(parse_models("all")) == len(harness.MODELS)
+    assert len(parse_models("all")) == len(bconfig.MODELS)
     with pytest.raises(ValueError, match="valid"):
         parse_models("dqn")
 
@@ -256,13 +265,15 @@ def test_quick_real_baseline_rows(tmp_path):
         str(out),
         "--quiet",
         "--no-tensorboard",
+        "--engine",
+        "inline",
     ]
     assert main(argv) == 0
     res = load_results(out)
     rows = {r.key: r for r in res.envs[0].rows}
     assert all(r.ok for r in rows.values()), [r.error for r in rows.values()]
     assert rows["oracle"].mean_total_cost < rows["zero"].mean_total_cost
-    assert rows["zero"].optimality_gap > 0 and rows["random"].env_queries == 0
+    assert rows["zero"].optimality_gap > 0 and rows["random"].f_evals == 0
     assert len(rows["zero"].true_dynamics["eval_cost"].mean) == 21
     assert (out / "Pendulum-cont.png").exists() and (out / "results.md").exists()
 
@@ -271,7 +282,7 @@ def test_quick_real_baseline_rows(tmp_path):
 def test_full_quick_run_every_row(tmp_path):
     """`--quick` with every row on the paper's three envs: nothing fails, all outputs exist."""
     out = tmp_path / "quick"
-    assert main(["--quick", "--out", str(out), "--quiet", "--jobs", "2"]) == 0
+    assert main(["--quick", "--out", str(out), "--quiet"]) == 0
     res = load_results(out)
     assert [e.spec.env_id for e in res.envs] == [
         "MountainCar-cont",
@@ -281,8 +292,8 @@ def test_full_quick_run_every_row(tmp_path):
     for env in res.envs:
         failed = [(r.name, r.error) for r in env.rows if not r.ok]
         assert not failed, failed
-        assert {r.key for r in env.rows} == set(harness.MODELS)
+        assert {r.key for r in env.rows} == set(bconfig.MODELS)
         assert (out / f"{env.spec.slug}.png").exists()
-        flows = [r for r in env.rows if harness.MODELS[r.key].hamiltonian]
+        flows = [r for r in env.rows if bconfig.MODELS[r.key].hamiltonian]
         assert flows and all(r.learned_flow is not None for r in flows)
     assert list((out / "tensorboard").rglob("events.out.tfevents*"))

@@ -2,15 +2,20 @@
 
 Examples::
 
-    # the full benchmark (all rows, the paper's 3 envs, seed 0) plus the docs page
+    # the full benchmark (all rows, the paper's 3 envs, seeds 0-4; Ray Tune, local) + docs
     python -m pmp_agents.benchmark --out results/full --docs docs/benchmarks.md
+    # the same, continuing an interrupted run (finished trials are kept)
+    python -m pmp_agents.benchmark --out results/full --resume
+    # on a Ray cluster (`ray start --head` on one machine, `ray start --address HEAD:6379`
+    # on the others)
+    python -m pmp_agents.benchmark --out results/full --address HEAD:6379
     # a < 2 min smoke run
     python -m pmp_agents.benchmark --quick --out results/quick
     # MountainCar at a horizon where the task is solvable (the oracle needs 2 substeps there)
     python -m pmp_agents.benchmark --env MountainCar-cont --horizon 200 --dt 1 --substeps 2
-    # a few rows, several seeds, a fixed budget of env queries per learner
+    # a few rows, several seeds, a fixed budget of f evaluations per learner
     python -m pmp_agents.benchmark --env Pendulum-cont --models zero,sac_time,neuralpmp,oracle \\
-        --seeds 0,1,2 --budget 20000
+        --seeds 0,1,2 --budget 200000 --neuralpmp-params best.yaml
     # regenerate results.md, the plots and the docs page from an earlier run
     python -m pmp_agents.benchmark --from-json results/full/results.json --docs docs/benchmarks.md
 """
@@ -21,17 +26,19 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from pmp_agents.benchmark.harness import (
+from pmp_agents.benchmark.config import (
     DEFAULT_CONTROL_MODES,
+    DEFAULT_CURVE_BUDGETS,
     MODEL_GROUPS,
     MODELS,
     PAPER_ENVS,
     QUICK_SETTINGS,
     BenchmarkConfig,
     EnvSpec,
-    load_results,
-    run_benchmark,
 )
+from pmp_agents.benchmark.grid import run_benchmark
+from pmp_agents.benchmark.report import render_markdown, write_outputs
+from pmp_agents.benchmark.results import load_results
 
 
 def _int_list(text: str) -> list[int]:
@@ -76,12 +83,41 @@ def build_parser() -> argparse.ArgumentParser:
         help="control modes of every Hamiltonian row ('default' = the model's own, 'all' = "
         "every mode it offers); default %(default)s.",
     )
-    p.add_argument("--seeds", type=_int_list, default=[0], help="training seeds, e.g. 0,1,2.")
+    p.add_argument(
+        "--seeds",
+        type=_int_list,
+        default=None,
+        help="training seeds, e.g. 0,1,2 (default 0,1,2,3,4; --quick: 0).",
+    )
     p.add_argument(
         "--budget",
         type=int,
         default=None,
-        help="env queries per learner (default: the tuned YAML / paper settings).",
+        help="counted f evaluations per learner (RL rows: budget // (4*substeps) env steps; "
+        "default: the tuned YAML / paper settings).",
+    )
+    p.add_argument(
+        "--matched-budget",
+        type=int,
+        default=None,
+        help="f evaluations at which every learner is also evaluated on all test states "
+        "(default 1,000,000; 0: none).",
+    )
+    p.add_argument(
+        "--curve-budgets",
+        type=_int_list,
+        default=None,
+        help="learning-curve grid in f evaluations, shared by all learners (default "
+        + ",".join(str(b) for b in DEFAULT_CURVE_BUDGETS)
+        + ").",
+    )
+    p.add_argument("--n-curve", type=int, default=None, help="curve states (default 500).")
+    p.add_argument(
+        "--neuralpmp-params",
+        default=None,
+        metavar="YAML",
+        help="NeuralPMP(env, **params) kwargs for the default-preset rows (e.g. the file "
+        "python -m pmp_agents.tune writes).",
     )
     p.add_argument("--horizon", type=float, default=None, help="T for every env without its own.")
     p.add_argument("--dt", type=float, default=None, help="control interval for every env.")
@@ -105,13 +141,31 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PATH",
         help="also write the docs page there (PNGs under its folder/benchmarks/).",
     )
-    p.add_argument("--strict", action="store_true", help="stop at the first failing row.")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1).")
     p.add_argument(
-        "--jobs",
-        type=int,
-        default=1,
-        help="worker processes running rows in parallel (default 1; 2 on 2 cores).",
+        "--strict", action="store_true", help="stop at the first failing row (--engine inline)."
+    )
+    p.add_argument("--threads", type=int, default=1, help="torch threads per trial (default 1).")
+    p.add_argument(
+        "--engine",
+        choices=("ray", "inline"),
+        default="ray",
+        help="ray: one Ray Tune trial per (env, learner, seed) (default); inline: the same "
+        "trials one after the other in this process.",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster to join ('auto' or HOST:6379; default: a local cluster started "
+        "inside this process).",
+    )
+    p.add_argument("--cpus-per-trial", type=float, default=1.0, help="default 1.")
+    p.add_argument(
+        "--max-failures", type=int, default=1, help="retries of a failing trial (default 1)."
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the finished trials in --out/trials and run only the others.",
     )
     p.add_argument("--no-tensorboard", action="store_true", help="skip TensorBoard runs.")
     p.add_argument("--no-save-models", action="store_true", help="do not save trained models.")
@@ -134,11 +188,23 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         for part in item.split(",")
         if part.strip()
     ]
+    extra: dict = {}
+    if args.seeds is not None:
+        extra["seeds"] = list(args.seeds)
+    if args.matched_budget is not None:
+        extra["matched_budget"] = args.matched_budget or None
+    if args.curve_budgets is not None:
+        extra["curve_budgets"] = list(args.curve_budgets)
+    if args.n_curve is not None:
+        extra["n_curve"] = args.n_curve
+    if args.neuralpmp_params:
+        from pmp_agents.tune import read_params
+
+        extra["neuralpmp_params"] = read_params(args.neuralpmp_params)
     cfg = BenchmarkConfig(
         envs=specs,
         models=[args.models],
         control_modes=[m.strip() for m in args.control_modes.split(",") if m.strip()],
-        seeds=list(args.seeds),
         budget=args.budget,
         test_seed=args.test_seed,
         stats_seed=args.stats_seed,
@@ -148,10 +214,15 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         docs=args.docs,
         strict=args.strict,
         threads=args.threads,
-        jobs=args.jobs,
+        engine=args.engine,
+        address=args.address,
+        cpus_per_trial=args.cpus_per_trial,
+        max_failures=args.max_failures,
+        resume=args.resume,
         tensorboard=not args.no_tensorboard,
         save_models=not args.no_save_models,
         verbose=not args.quiet,
+        **extra,
     )
     if args.n_test is not None:
         cfg.n_test = args.n_test
@@ -173,8 +244,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.from_json:
         from pathlib import Path
 
-        from pmp_agents.benchmark.report import write_outputs
-
         results = load_results(args.from_json)
         out = Path(args.out) if "--out" in argv_list else Path(args.from_json).parent
         paths = write_outputs(results, out, docs=args.docs, tensorboard=False)
@@ -186,8 +255,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as err:
         parser.error(str(err))
     results = run_benchmark(cfg, command=["python", "-m", "pmp_agents.benchmark", *argv_list])
-    from pmp_agents.benchmark.report import render_markdown
-
     print(render_markdown(results))
     failed = sum(not r.ok for e in results.envs for r in e.rows)
     print(
