@@ -39,7 +39,15 @@ import yaml
 
 from pmp_agents.benchmark.config import VALIDATION_SEED, EnvSpec, default_curve_budgets
 
-__all__ = ["DEFAULT_SPACE", "neuralpmp_trainable", "read_params", "run_study", "search_space"]
+__all__ = [
+    "DEFAULT_SPACE",
+    "neuralpmp_trainable",
+    "read_params",
+    "run_study",
+    "search_space",
+    "tune_reporter",
+    "validation_states",
+]
 
 #: a small default search space over NeuralPMP constructor kwargs
 DEFAULT_SPACE: dict[str, Any] = {
@@ -117,7 +125,6 @@ def validation_states(spec: EnvSpec, n: int, seed: int) -> torch.Tensor:
 def neuralpmp_trainable(config: dict[str, Any], setup: dict[str, Any]) -> None:
     """One trial: NeuralPMP with ``config``'s kwargs, J on the validation states reported at
     every budget point (``tune.report({"J", "f_evals", "budget", "wall_time_s"})``)."""
-    from ray import tune
 
     from pmp_agents.benchmark.curves import CurveCallback
     from pmp_agents.envs import make
@@ -126,7 +133,7 @@ def neuralpmp_trainable(config: dict[str, Any], setup: dict[str, Any]) -> None:
     torch.set_num_threads(1)
     spec = EnvSpec.parse(setup["env"])
     q_val = validation_states(spec, setup["n_val"], setup["validation_seed"])
-    cb = CurveCallback(spec.problem(), q_val, setup["budgets"], report=_reporter(tune))
+    cb = CurveCallback(spec.problem(), q_val, setup["budgets"], report=tune_reporter())
     model = NeuralPMP(
         make(spec.env_id, **spec.env_kwargs), seed=setup["seed"], verbose=0, **dict(config)
     )
@@ -136,7 +143,11 @@ def neuralpmp_trainable(config: dict[str, Any], setup: dict[str, Any]) -> None:
     cb.check()
 
 
-def _reporter(tune: Any) -> Callable[[dict[str, Any]], None]:
+def tune_reporter() -> Callable[[dict[str, Any]], None]:
+    """A :class:`CurveCallback` ``report`` that hands each curve point to ``tune.report``
+    (``J``; non-finite as 1e30, so that the scheduler and the searcher can rank it)."""
+    from ray import tune
+
     def report(record: dict[str, Any]) -> None:
         j = record["J"]
         tune.report(

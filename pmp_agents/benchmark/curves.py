@@ -22,7 +22,6 @@ import os
 import signal
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -141,9 +140,15 @@ class CurveCallback(BaseCallback):
                 del self.pending_snapshots[name]
 
     def _record(self, budget: int, count: int) -> None:
-        if self.kill_marker and not Path(self.kill_marker).exists():
-            Path(self.kill_marker).write_text(f"killed pid {os.getpid()}\n")
-            os.kill(os.getpid(), signal.SIGKILL)
+        if self.kill_marker:
+            try:  # atomic: of two trials racing here, only one creates it (and dies)
+                fd = os.open(self.kill_marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                self.kill_marker = None
+            else:
+                os.write(fd, f"{os.getpid()}\n".encode())
+                os.close(fd)
+                os.kill(os.getpid(), signal.SIGKILL)
         t0 = time.perf_counter()
         wall = self.train_time()
         roll = rollout_J(self.model, self.problem, self.q0, self.observe_time)

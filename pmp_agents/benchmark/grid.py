@@ -227,7 +227,7 @@ def _run_ray(todo: list[Unit], specs: list[EnvSpec], cfg: BenchmarkConfig, out: 
                 "benchmark": cfg_dict,
                 "out": str(out.resolve()),
             },
-            tune_config=tune.TuneConfig(reuse_actors=False),
+            tune_config=tune.TuneConfig(reuse_actors=True),
             run_config=tune.RunConfig(
                 name=f"benchmark_{datetime.now(timezone.utc):%Y%m%dT%H%M%S_%f}",
                 storage_path=str((out / "ray").resolve()),
