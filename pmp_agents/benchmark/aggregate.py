@@ -14,7 +14,8 @@ rliable computes everything: IQM and mean (``metrics.aggregate_iqm``/``aggregate
 stratified-bootstrap CIs (``library.get_interval_estimates``), performance profiles
 (``library.score_distributions``) and the probability of improvement
 (``metrics.probability_of_improvement``) of NeuralPMP over each RL row. The bootstrap is
-seeded (``numpy.random.RandomState(seed)``).
+seeded: rliable 1.2 resamples with numpy's global generator, so :func:`rliable_aggregates`
+seeds it for the call (and restores its state afterwards).
 """
 
 from __future__ import annotations
@@ -104,10 +105,18 @@ def rliable_aggregates(
     :return: ``{"iqm": {k: {"value", "ci"}}, "mean": ..., "profile": {"tau", k: {"value",
         "ci_low", "ci_high"}}, "probability_of_improvement": {"x>y": {"value", "ci"}}}``.
     """
-    with warnings.catch_warnings():
-        # arch (under rliable) deprecates the RandomState rliable hands it; same draws
-        warnings.simplefilter("ignore", FutureWarning)
-        return _rliable_aggregates(scores, seed, reps, taus, pairs, level)
+    # rliable's StratifiedBootstrap draws its resamples from numpy's *global* generator
+    # (np.random.choice; its random_state argument is not used for them): seed that one for
+    # reproducible intervals, and give the caller's global state back afterwards
+    state = np.random.get_state()  # noqa: NPY002  (rliable uses the legacy global one)
+    np.random.seed(seed)  # noqa: NPY002
+    try:
+        with warnings.catch_warnings():
+            # arch (under rliable) deprecates the RandomState rliable hands it
+            warnings.simplefilter("ignore", FutureWarning)
+            return _rliable_aggregates(scores, seed, reps, taus, pairs, level)
+    finally:
+        np.random.set_state(state)  # noqa: NPY002
 
 
 def _rliable_aggregates(scores, seed, reps, taus, pairs, level) -> dict[str, Any]:
