@@ -286,7 +286,7 @@ def run_study(
         "searcher": "optuna TPE",
         "wall_time_s": wall,
         "best_J": None if best is None else best["final_J"],
-        "best_params": None if best is None else best["params"],
+        "best_params": None if best is None else dict(best["params"]),
         "trials": rows,
     }
     out.mkdir(parents=True, exist_ok=True)

@@ -29,7 +29,10 @@ class FakeHamiltonianModel:
 
     CONTROL_MODES = ("costate_feedback", "open_loop")
 
-    def __init__(self, env, preset="ours", seed=0, tensorboard_log=None, verbose=0):
+    constructed: list = []  # the kwargs of every construction (for --neuralpmp-params)
+
+    def __init__(self, env, preset="ours", seed=0, tensorboard_log=None, verbose=0, **kwargs):
+        FakeHamiltonianModel.constructed.append((preset, kwargs))
         self.problem = env.unwrapped.problem
         self.preset, self.seed = preset, seed
         self.control_mode = "costate_feedback"
@@ -297,3 +300,40 @@ def test_full_quick_run_every_row(tmp_path):
         flows = [r for r in env.rows if bconfig.MODELS[r.key].hamiltonian]
         assert flows and all(r.learned_flow is not None for r in flows)
     assert list((out / "tensorboard").rglob("events.out.tfevents*"))
+
+
+def test_cli_neuralpmp_params_file(tmp_path, standins):
+    """--neuralpmp-params YAML: kwargs of the default-preset rows (not the paper preset)."""
+    params = tmp_path / "best.yaml"
+    params.write_text("# tuned\nlearning_rate: 0.01\nbatch_size: 64\n")
+    FakeHamiltonianModel.constructed.clear()
+    argv = [
+        "--env", "Pendulum-cont", "--models", "neuralpmp,random_hamiltonian_paper",
+        "--quick", "--n-test", "12", "--out", str(tmp_path / "out"), "--quiet",
+        "--engine", "inline", "--no-tensorboard", "--neuralpmp-params", str(params),
+    ]  # fmt: skip
+    assert main(argv) == 0
+    assert load_results(tmp_path / "out").config.neuralpmp_params == {
+        "learning_rate": 0.01, "batch_size": 64,
+    }  # fmt: skip
+    kwargs = dict(FakeHamiltonianModel.constructed)
+    assert kwargs["ours"] == {"learning_rate": 0.01, "batch_size": 64} and kwargs["paper"] == {}
+    with pytest.raises(FileNotFoundError, match="pmp_agents.tune"):
+        main([*argv[:-1], str(tmp_path / "missing.yaml")])
+
+
+def test_inline_engine_retries_a_failing_trial(tmp_path, standins):
+    calls = []
+
+    def flaky(ctx, keys):
+        calls.append(ctx.seed)
+        if len(calls) == 1:
+            raise RuntimeError("transient failure")
+        return _zero_runner(ctx, keys)
+
+    register_model(ModelSpec("test_flaky", "Stand-in flaky", "test_flaky"), flaky)
+    res = run_benchmark(_config(tmp_path, ["test_flaky"], max_failures=1), write=False)
+    assert calls == [0, 0] and res.envs[0].rows[0].ok
+    res = run_benchmark(_config(tmp_path, ["test_broken"], max_failures=2), write=False)
+    row = res.envs[0].rows[0]
+    assert not row.ok and row.extra["attempts"] == 3 and "ImportError" in row.traceback

@@ -73,19 +73,31 @@ def test_tiny_grid_end_to_end(tmp_path, ray_cluster):
     assert back.aggregates["iqm"] == agg["iqm"] and back.to_dict() == res.to_dict()
 
 
-def test_sigkilled_trial_is_retried(tmp_path, ray_cluster):
+def test_killed_and_failing_trials(tmp_path, ray_cluster):
+    """One PPO trial SIGKILLs its worker mid-run and is retried; the oracle's trial raises
+    every time (``oracle_restarts=0`` passes the driver) and is recorded with its traceback
+    after 1 + max_failures attempts; the rest go on, and every result is there once."""
     marker = tmp_path / "killed"
     cfg = BenchmarkConfig(
-        out=str(tmp_path / "out"), debug_kill_once=str(marker), max_failures=1, **TINY
+        out=str(tmp_path / "out"),
+        debug_kill_once=str(marker),
+        max_failures=1,
+        **{**TINY, "oracle_restarts": 0},
     )
     res = run_benchmark(cfg, write=False)
-    killed_pid = int(marker.read_text())
-    rows = res.envs[0].rows
-    assert all(r.ok for r in rows), [r.error for r in rows if not r.ok]
-    keys = [(r.key, r.seed) for r in rows]
-    assert len(keys) == len(set(keys)) == 4  # every result exactly once
-    pids = [json.loads(p.read_text())["pid"] for p in _records(tmp_path / "out")]
-    assert len(pids) == 4 and killed_pid not in pids  # the killed one was redone elsewhere
+    killed_at = marker.stat().st_mtime
+    rows = {(r.key, r.seed): r for r in res.envs[0].rows}
+    assert len(rows) == len(res.envs[0].rows) == 4  # every result exactly once
+    assert all(rows[k].ok for k in [("zero", None), ("ppo", 0), ("ppo", 1)])
+    records = [json.loads(p.read_text()) for p in _records(tmp_path / "out")]
+    assert len(records) == 4
+    # the killed PPO trial was started again after the kill, and finished
+    ppo = [r for r in records if r["unit"]["family"] == "ppo"]
+    assert any(r["started_unix"] > killed_at for r in ppo) and all(r["status"] == "ok" for r in ppo)
+    oracle = rows[("oracle", None)]
+    assert not oracle.ok and "restarts must be >= 1" in oracle.error
+    assert 'File "' in oracle.traceback and "solve_oracle" in oracle.traceback
+    assert "\x1b" not in oracle.traceback and oracle.extra["attempts"] == 2
 
 
 @pytest.mark.slow  # a driver subprocess, about 25 s

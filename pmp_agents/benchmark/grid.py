@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -180,8 +181,8 @@ def _run_inline(todo: list[Unit], specs: list[EnvSpec], cfg: BenchmarkConfig, ou
     for unit in todo:
         spec = specs[unit.env_index]
         for attempt in range(cfg.max_failures + 1):
-            try:
-                record = run_trial(spec, unit, cfg, out, catch=not cfg.strict)
+            try:  # as in a Ray trial: a runner's exception fails the trial, which is retried
+                record = run_trial(spec, unit, cfg, out, catch=False)
                 break
             except Exception as err:
                 if cfg.strict:
@@ -241,10 +242,10 @@ def _run_ray(todo: list[Unit], specs: list[EnvSpec], cfg: BenchmarkConfig, out: 
             unit = Unit.from_dict(result.config["unit"])
             spec = specs[unit.env_index]
             path = trial_path(out, spec, unit)
-            if result.error is not None:
-                err = result.error
-                text = f"{type(err).__name__}: {str(err).strip().splitlines()[-1:]}"
-                write_trial(path, failure_record(unit, text, str(err), cfg.max_failures + 1))
+            if result.error is not None:  # failed max_failures + 1 times: record it
+                tb = re.sub(r"\x1b\[[0-9;]*m", "", str(result.error)).strip()  # no colours
+                last = tb.splitlines()[-1] if tb else type(result.error).__name__
+                write_trial(path, failure_record(unit, last, tb, cfg.max_failures + 1))
             record = read_trial(path)
             if record is not None:
                 _log_record(cfg, spec, record)

@@ -233,6 +233,12 @@ def plot_curves(env: EnvResult, path) -> Path | None:
                 drawn[j] = drawn[j] or bool(ok.any())
                 ax.plot(x[ok], med[ok], label=label, **style)
                 ax.fill_between(x[ok], q1[ok], q3[ok], color=style["color"], alpha=0.15, lw=0)
+        j_star = _oracle_curve_J(env)
+        zero = next((r for r in env.rows if r.key == "zero" and r.ok), None)
+        j_zero = None if zero is None else zero.extra.get("J_curve_states")
+        if j_star and j_zero and j_star > 0 and j_zero / j_star - 1 > floor:
+            for ax in axes[0]:
+                ax.axhline(j_zero / j_star - 1, color="0.45", ls=":", lw=1.2, label="zero control")
         xlabels = ("counted evaluations of f", "training wall time [s]")
         for ax, xlabel, has_data in zip(axes[0], xlabels, drawn):
             if has_data:  # (a log axis without positive data cannot be drawn)
@@ -241,7 +247,10 @@ def plot_curves(env: EnvResult, path) -> Path | None:
             ax.set_xlabel(xlabel)
             ax.set_ylabel("gap to the oracle, J / J* − 1")
             ax.grid(alpha=0.3, which="both")
-        axes[0][0].legend(loc="upper center", bbox_to_anchor=(1.05, -0.15), ncol=3, frameon=False)
+        handles, labels = axes[0][0].get_legend_handles_labels()
+        fig.legend(
+            handles, labels, loc="lower center", ncol=3, frameon=False, bbox_to_anchor=(0.5, -0.08)
+        )
         fig.suptitle(f"{env.key}: learning curves (median, inter-quartile band over seeds)")
         fig.tight_layout()
         fig.savefig(path, dpi=110, bbox_inches="tight")

@@ -192,7 +192,7 @@ def run_trial(
     :param catch: turn a runner's exception into failed rows (inline engine); otherwise it
         propagates so that Ray Tune retries the trial.
     """
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     torch.set_num_threads(max(1, int(cfg.threads)))
     problem = spec.problem()
     q0 = test_states(problem, cfg)
@@ -210,6 +210,7 @@ def run_trial(
         "rows": rows,
         "wall_time_s": time.perf_counter() - t0,
         "pid": os.getpid(),
+        "started_unix": started,
         "finished": datetime.now(timezone.utc).isoformat(timespec="microseconds"),
     }
     write_trial(trial_path(out, spec, unit), record)
