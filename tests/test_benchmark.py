@@ -185,6 +185,18 @@ def test_results_json_round_trip(tmp_path, standins):
     assert back.to_dict() == raw
     assert back == BenchmarkResults.from_dict(res.to_dict())
     assert [r.name for r in back.envs[0].rows] == [r.name for r in res.envs[0].rows]
+    # a v1 file (one seed, "env_queries") still loads; its count is kept aside
+    v1 = json.loads(json.dumps(raw))
+    v1["schema"] = "pmp-agents-benchmark/1"
+    v1["config"]["jobs"] = 2
+    for row in v1["envs"][0]["rows"]:
+        for key in ("f_evals", "env_steps", "access_counts", "curve"):
+            row.pop(key)
+        row["env_queries"] = 7
+    (tmp_path / "v1.json").write_text(json.dumps(v1))
+    old = load_results(tmp_path / "v1.json")
+    assert old.envs[0].rows[0].extra["v1_env_queries"] == 7 and old.envs[0].rows[0].curve is None
+    render_markdown(old)
     raw["schema"] = "something-else"
     (tmp_path / "bad.json").write_text(json.dumps(raw))
     with pytest.raises(ValueError, match="schema"):
@@ -337,3 +349,19 @@ def test_inline_engine_retries_a_failing_trial(tmp_path, standins):
     res = run_benchmark(_config(tmp_path, ["test_broken"], max_failures=2), write=False)
     row = res.envs[0].rows[0]
     assert not row.ok and row.extra["attempts"] == 3 and "ImportError" in row.traceback
+
+
+def test_resume_keeps_finished_trials_of_the_same_settings(tmp_path, standins):
+    models = ["test_zero", "neuralpmp"]
+    first = run_benchmark(_config(tmp_path, models, resume=True), write=False)
+    assert first.machine["engine"]["resumed_trials"] == 0
+    records = sorted((tmp_path / "out" / "trials").rglob("*.json"))
+    stamps = [json.loads(p.read_text())["finished"] for p in records]
+    again = run_benchmark(_config(tmp_path, models, resume=True), write=False)
+    assert again.machine["engine"]["resumed_trials"] == 2
+    assert [json.loads(p.read_text())["finished"] for p in records] == stamps
+    assert render_markdown(again, timings=False) == render_markdown(first, timings=False)
+    # other settings (here the test set) make the old records stale: run again
+    other = run_benchmark(_config(tmp_path, models, resume=True, n_test=30), write=False)
+    assert other.machine["engine"]["resumed_trials"] == 0
+    assert other.envs[0].rows[0].true_dynamics["total_cost"].n == 30

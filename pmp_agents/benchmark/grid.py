@@ -20,6 +20,7 @@ Engines:
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import re
@@ -38,6 +39,7 @@ from pmp_agents.benchmark.results import BenchmarkResults, EnvResult, RowResult,
 from pmp_agents.benchmark.run import test_states
 from pmp_agents.benchmark.trial import (
     Unit,
+    config_hash,
     failure_record,
     read_trial,
     run_trial,
@@ -203,7 +205,15 @@ def _trainable(config: dict[str, Any]) -> None:
     unit = Unit.from_dict(config["unit"])
     spec = cfg.env_specs()[unit.env_index]
     record = run_trial(spec, unit, cfg, Path(config["out"]), catch=False)
-    tune.report({"trial_wall_time_s": record["wall_time_s"], "rows": len(record["rows"])})
+    # the record also travels with the result: on a multi-machine cluster the trial may have
+    # written its file on another machine's disk
+    tune.report(
+        {
+            "trial_wall_time_s": record["wall_time_s"],
+            "rows": len(record["rows"]),
+            "record_json": json.dumps(record, allow_nan=False),
+        }
+    )
 
 
 def _run_ray(todo: list[Unit], specs: list[EnvSpec], cfg: BenchmarkConfig, out: Path) -> dict:
@@ -247,6 +257,9 @@ def _run_ray(todo: list[Unit], specs: list[EnvSpec], cfg: BenchmarkConfig, out: 
                 last = tb.splitlines()[-1] if tb else type(result.error).__name__
                 write_trial(path, failure_record(unit, last, tb, cfg.max_failures + 1))
             record = read_trial(path)
+            if record is None and (result.metrics or {}).get("record_json"):
+                record = json.loads(result.metrics["record_json"])
+                write_trial(path, record)
             if record is not None:
                 _log_record(cfg, spec, record)
         trial_times = [
@@ -320,12 +333,14 @@ def run_benchmark(
     for spec in specs:  # validate before any work; also warms the substeps cache
         test_states(spec.problem(), BenchmarkConfig(envs=[spec], n_test=1, seeds=[0]))
     grid = units(specs, cfg)
-    todo = []
+    todo, digest = [], config_hash(cfg)
     for unit in grid:
         path = trial_path(out, specs[unit.env_index], unit)
         record = read_trial(path) if cfg.resume else None
         if record is not None and record.get("status") != "failed":
-            continue  # finished: kept as it is
+            if record.get("config_hash") == digest:
+                continue  # finished with these settings: kept as it is
+            _log(cfg, f"{path}: made with other settings; running it again")
         path.unlink(missing_ok=True)
         todo.append(unit)
     _log(cfg, f"benchmark: {len(grid)} trials, {len(grid) - len(todo)} already finished")
@@ -338,11 +353,13 @@ def run_benchmark(
     engine["resumed_trials"] = len(grid) - len(todo)
     envs = []
     for i, spec in enumerate(specs):
-        records = [read_trial(trial_path(out, spec, u)) for u in grid if u.env_index == i]
-        missing = [u for u, r in zip([u for u in grid if u.env_index == i], records) if r is None]
-        for u in missing:  # a trial Ray lost without a result (should not happen)
-            rec = failure_record(u, "RuntimeError: the trial left no record", None, 0)
-            records[[x for x in grid if x.env_index == i].index(u)] = rec
+        records = [
+            read_trial(trial_path(out, spec, u))
+            # a trial that left no record (Ray lost it): recorded as failed
+            or failure_record(u, "RuntimeError: the trial left no record", None, 0)
+            for u in grid
+            if u.env_index == i
+        ]
         envs.append(assemble(spec, records))
     results = BenchmarkResults(
         config=cfg,

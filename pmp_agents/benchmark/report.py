@@ -62,16 +62,64 @@ SCHEMA_NOTE = """\
 ## Output files
 
 `--out DIR` receives `results.json` (every number above plus the full protocol, seeds,
-configuration and package versions; schema `pmp-agents-benchmark/1`, documented in
-`pmp_agents.benchmark.results.BenchmarkResults`; `load_results(path)` reads it back),
-`results.md` (these tables), one PNG per env (`{env}.png`: mean ± √(adjusted variance) of the
-eval cost over time, true dynamics and learned flow), TensorBoard runs
-(`tensorboard/eval/{env}/{row}`: `eval/true_dynamics/eval_cost_mean` etc. against the control
-index k; `tensorboard/train/{env}`: the learners' own training logs) and the trained models
+configuration, package versions, the Ray engine's settings and the rliable aggregates;
+schema `pmp-agents-benchmark/2`, documented in
+`pmp_agents.benchmark.results.BenchmarkResults`; `load_results(path)` reads it back, v1 files
+too), `results.md` (these tables), per env `{env}.png` (mean ± √(adjusted variance) of the
+eval cost over time, true dynamics and learned flow) and `{env}_curves.png` (learning
+curves), `profiles.png` (rliable performance profiles), `trials/{env}/{family}__seed{s}.json`
+(one record per finished Ray Tune trial: what `--resume` keeps), `ray/` (Ray Tune's own
+experiment logs), TensorBoard runs (`tensorboard/eval/{env}/{row}`:
+`eval/true_dynamics/eval_cost_mean` etc. against the control index k;
+`tensorboard/train/{env}`: the learners' own training logs) and the trained models
 (`models/{env}/`). Each row of `results.json` holds, per metric, the mean, adjusted variance
 and 95% CI at every evaluation time, `J`, the running and terminal costs, the optimality gap,
-wall times, env queries, the learner's settings and, for a failed row, its error and
-traceback.
+wall times, counted f evaluations (and env steps), the learner's access counts if it keeps
+them, its learning curve, its J at the matched budget, its settings and, for a failed row,
+its error and traceback.
+"""
+
+#: the v2 protocol, at the top of the docs page
+PROTOCOL_V2 = """\
+## Protocol (v2)
+
+- **Budget unit: counted evaluations of the dynamics f** (SPEC §8). An RL env step costs
+  the integrator's evaluations per step (RK4: 4 × substeps; Euler problems: 1), shown with
+  the env steps beside; NeuralPMP/DiscretePMP count their own (`model.num_timesteps`; their
+  `access_counts` ledger is stored when they keep one). The oracle differentiates the model
+  and has no count. `--budget B` gives every learner B evaluations.
+- **Learning curves.** Every learner's true-dynamics J on a fixed evaluation set (the first
+  500 test states) whenever its count crosses a point of *one* log grid shared by all
+  learners (default 10k … 3M f evaluations, `--curve-budgets`), recorded by an SB3 callback
+  (`pmp_agents.benchmark.curves.CurveCallback`: PPO, SAC and NeuralPMP all call `on_step`).
+  `{env}_curves.png`: gap to the oracle J/J* − 1 (log) against f evaluations and against
+  training wall time (the curve's own evaluations excluded), median and inter-quartile band
+  over seeds.
+- **Final evaluation** on all 2000 test states at each learner's tuned budget (the rows of
+  the tables) and at a matched budget (default 1M f evaluations, `--matched-budget`; RL
+  rows train on to reach it), beside it in the tables.
+- **Seeds.** 5 training seeds per learner by default (`--seeds`); zero control and the
+  oracle run once. Per row, the paper's adjusted variance and a bootstrap CI over the test
+  states, as in v1.
+- **Aggregates (rliable).** Normalised score s = (J_zero − J)/(J_zero − J*) per env and
+  seed; IQM and mean with 95% stratified-bootstrap CIs, performance profiles
+  (`profiles.png`) and the probability of improvement of NeuralPMP over each RL row, all
+  computed by the rliable library. Envs where the oracle does not beat zero control
+  (MountainCar at T = 1) are left out.
+- **Tuning never sees the test states.** `python -m pmp_agents.tune` (Optuna TPE + ASHA in
+  Ray Tune) scores configurations on validation states: the test distribution drawn with
+  seed 1000003 (the test states use seed 0). Its `best_params.yaml` feeds
+  `--neuralpmp-params`.
+- **Engine: Ray Tune.** One trial per (env, learner, seed), 1 CPU each (`--cpus-per-trial`),
+  on a Ray cluster started inside the process (no set-up). A failing trial is retried
+  (`--max-failures`, default 1) and then recorded with its traceback; the rest go on.
+  `--resume` keeps every finished trial (`trials/`) and runs only the others. On two
+  machines: `ray start --head --port 6379` on the first, `ray start --address FIRST:6379`
+  on the second (same Python environment on both), then run the benchmark on the first
+  with `--address FIRST:6379`; trial records travel back with their results (trained models
+  and training TensorBoard logs stay on the machine that ran the trial unless `--out` is a
+  shared folder). Measured overhead on the 2-core development machine: about 9 s to start
+  the trial workers once per run, then about 0.03 s per trial.
 """
 
 
@@ -276,6 +324,7 @@ def write_docs(results: BenchmarkResults, path: str | os.PathLike) -> Path:
         "",
         *summary_lines(results),
         "",
+        PROTOCOL_V2,
         EXPLANATION,
         "",
         "MountainCar-cont at the paper's T = 1 is one Gym step: the car can barely move, so "

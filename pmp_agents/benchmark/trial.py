@@ -9,6 +9,7 @@ only the trials without one; :func:`read_trial` reads them back.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -27,7 +28,16 @@ from pmp_agents.benchmark.run import RunContext, run_family, test_states
 from pmp_agents.benchmark.stats import summarize
 from pmp_agents.envs import ControlProblem
 
-__all__ = ["Unit", "read_trial", "run_trial", "to_row", "trial_path", "units", "write_trial"]
+__all__ = [
+    "Unit",
+    "config_hash",
+    "read_trial",
+    "run_trial",
+    "to_row",
+    "trial_path",
+    "units",
+    "write_trial",
+]
 
 
 @dataclass(frozen=True)
@@ -59,6 +69,22 @@ def units(specs: list[EnvSpec], cfg: BenchmarkConfig) -> list[Unit]:
             for seed in cfg.seeds if seeded else cfg.seeds[:1]:
                 out.append(Unit(i, family, tuple(keys), int(seed)))
     return out
+
+
+#: settings that do not change a trial's result (a resumed run may change them freely)
+_NEUTRAL_FIELDS = {
+    "envs", "models", "seeds", "out", "docs", "strict", "threads", "engine", "address",
+    "cpus_per_trial", "max_failures", "resume", "tensorboard", "save_models", "verbose",
+    "debug_kill_once",
+}  # fmt: skip
+
+
+def config_hash(cfg: BenchmarkConfig) -> str:
+    """A digest of the settings a trial's result depends on: ``--resume`` reruns a trial
+    whose record was made with other ones (e.g. another budget or test set)."""
+    relevant = {k: v for k, v in cfg.to_dict().items() if k not in _NEUTRAL_FIELDS}
+    text = json.dumps(jsonable(relevant), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def trial_path(out: Path, spec: EnvSpec, unit: Unit) -> Path:
@@ -209,6 +235,7 @@ def run_trial(
         "status": "ok" if not failed else "rows_failed",
         "rows": rows,
         "wall_time_s": time.perf_counter() - t0,
+        "config_hash": config_hash(cfg),
         "pid": os.getpid(),
         "started_unix": started,
         "finished": datetime.now(timezone.utc).isoformat(timespec="microseconds"),
