@@ -121,10 +121,10 @@ def test_killed_driver_resumes_without_redoing(tmp_path, ray_cluster):
         p: (p.stat().st_mtime_ns, json.loads(p.read_text())["finished"]) for p in _records(out)
     }
     assert 1 <= len(before) < 4, "the driver should die with trials still unfinished"
-    cfg = BenchmarkConfig(
-        out=str(out), resume=True, **{**TINY, "budget": 40000, "matched_budget": None,
-                                      "curve_budgets": [20000]}
-    )  # fmt: skip
+    # the same settings as the command line (else --resume would rerun the stale records)
+    same = {**TINY, "budget": 40000, "matched_budget": None, "curve_budgets": [20000]}
+    same.update(n_replicates=1000, n_resamples=10_000)
+    cfg = BenchmarkConfig(out=str(out), resume=True, **same)
     res = run_benchmark(cfg, write=False)
     assert res.machine["engine"]["resumed_trials"] == len(before)
     assert res.machine["engine"]["trials"] == 4 - len(before)
