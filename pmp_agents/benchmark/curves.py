@@ -113,6 +113,11 @@ class CurveCallback(BaseCallback):
         """The learner's counted ``f`` evaluations so far."""
         return int(self.model.num_timesteps) * self.f_per_timestep
 
+    @property
+    def eval_time_s(self) -> float:
+        """Seconds spent in this callback's own evaluations (curve points and snapshots)."""
+        return self._eval_time
+
     def train_time(self) -> float:
         if self._t_start is None:
             return 0.0

@@ -127,7 +127,7 @@ def _sb3_runner(algo: str, observe_time: bool) -> FamilyRunner:
             kwargs["overrides"] = overrides
         model = _train_sb3(algo, ctx.spec.env_id, cb, **kwargs)
         cb.check()
-        train_time = time.perf_counter() - t0 - cb._eval_time
+        train_time = time.perf_counter() - t0 - cb.eval_time_s
         t1 = time.perf_counter()
         if "tuned" in cb.snapshots:
             snap = cb.snapshots["tuned"]
@@ -300,7 +300,7 @@ def _neuralpmp_runner(preset: str, phase1_key: str, full_key: str) -> FamilyRunn
             callback=cb,
         )
         _attach(cb, model)
-        t_phase1 = time.perf_counter() - t0 - cb._eval_time
+        t_phase1 = time.perf_counter() - t0 - cb.eval_time_s
         extra = {"preset": preset, "phase1_time_s": t_phase1}
         if phase1_key in keys:
             curve1 = {k: list(v) for k, v in cb.curve.items()}
@@ -308,7 +308,7 @@ def _neuralpmp_runner(preset: str, phase1_key: str, full_key: str) -> FamilyRunn
         if full_key not in keys:
             return rows
         ctx.log(f"NeuralPMP[{preset}] phase 2 ...")
-        t1, eval_before = time.perf_counter(), cb._eval_time
+        t1, eval_before = time.perf_counter(), cb.eval_time_s
         back_budget = None
         if budget is not None:
             frac = float(getattr(model, "backward_budget_fraction", 0.5))
@@ -326,7 +326,7 @@ def _neuralpmp_runner(preset: str, phase1_key: str, full_key: str) -> FamilyRunn
             if ctx.config.strict:
                 raise
             return [*rows, failed(full_key, err)]
-        t_phase2 = time.perf_counter() - t1 - (cb._eval_time - eval_before)
+        t_phase2 = time.perf_counter() - t1 - (cb.eval_time_s - eval_before)
         extra = {
             **extra,
             "phase2_time_s": t_phase2,
