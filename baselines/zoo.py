@@ -39,6 +39,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+import yaml
 from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.utils import ALGOS
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -52,6 +53,7 @@ __all__ = [
     "conf_file",
     "load_sb3",
     "register_neuralpmp",
+    "yaml_timesteps",
     "run_zoo_script",
     "train_sb3",
     "zoo_env_id",
@@ -139,6 +141,23 @@ def zoo_env_id(
     if not rest.get("observe_time", True):
         rest.pop("observe_time")
     return best, rest
+
+
+def yaml_timesteps(
+    algo: str,
+    env_id: str,
+    observe_time: bool = False,
+    env_kwargs: dict[str, Any] | None = None,
+    config: str | None = None,
+) -> int:
+    """The tuned ``n_timesteps`` (env steps) of the YAML entry :func:`train_sb3` would use."""
+    zoo_id, _ = zoo_env_id(env_id, observe_time, env_kwargs)
+    path = config or conf_file(_check_algo(algo))
+    with open(path) as fh:
+        table = yaml.safe_load(fh)
+    if zoo_id not in table:
+        raise ValueError(f"no entry {zoo_id!r} in {path}; entries: {', '.join(table)}.")
+    return int(float(table[zoo_id]["n_timesteps"]))
 
 
 @contextlib.contextmanager

@@ -12,20 +12,15 @@ import numpy as np
 import pytest
 import torch
 
-from pmp_agents.benchmark import harness
+from pmp_agents.benchmark import config as bconfig
+from pmp_agents.benchmark import learners as blearners
+from pmp_agents.benchmark import run as brun
 from pmp_agents.benchmark.__main__ import main
-from pmp_agents.benchmark.harness import (
-    BenchmarkConfig,
-    BenchmarkResults,
-    EnvSpec,
-    ModelSpec,
-    RowOutcome,
-    load_results,
-    parse_models,
-    register_model,
-    run_benchmark,
-)
+from pmp_agents.benchmark.config import BenchmarkConfig, EnvSpec, ModelSpec, parse_models
+from pmp_agents.benchmark.grid import run_benchmark
 from pmp_agents.benchmark.report import render_markdown
+from pmp_agents.benchmark.results import BenchmarkResults, RowOutcome, load_results
+from pmp_agents.benchmark.run import register_model
 from pmp_agents.envs import get_problem, rollout
 
 
@@ -34,7 +29,10 @@ class FakeHamiltonianModel:
 
     CONTROL_MODES = ("costate_feedback", "open_loop")
 
-    def __init__(self, env, preset="ours", seed=0, tensorboard_log=None, verbose=0):
+    constructed: list = []  # the kwargs of every construction (for --neuralpmp-params)
+
+    def __init__(self, env, preset="ours", seed=0, tensorboard_log=None, verbose=0, **kwargs):
+        FakeHamiltonianModel.constructed.append((preset, kwargs))
         self.problem = env.unwrapped.problem
         self.preset, self.seed = preset, seed
         self.control_mode = "costate_feedback"
@@ -70,7 +68,7 @@ def _zero_runner(ctx, keys):
         ctx.q0.shape[0], ctx.problem.num_steps, ctx.problem.control_dim, dtype=ctx.q0.dtype
     )
     roll = rollout(ctx.problem, ctx.q0, controls=u)
-    return [RowOutcome.from_rollout(keys[0], roll, env_queries=0)]
+    return [RowOutcome.from_rollout(keys[0], roll, f_evals=0)]
 
 
 def _best_constant_runner(ctx, keys):
@@ -90,16 +88,17 @@ def _broken_runner(ctx, keys):
 @pytest.fixture
 def standins(monkeypatch):
     """Stand-in zero/oracle/broken rows and the fake Hamiltonian model."""
-    monkeypatch.setattr(harness, "MODELS", dict(harness.MODELS))
-    monkeypatch.setattr(harness, "FAMILIES", dict(harness.FAMILIES))
-    monkeypatch.setattr(harness, "_neuralpmp_cls", lambda: FakeHamiltonianModel)
+    saved_models, saved_families = dict(bconfig.MODELS), dict(brun.FAMILIES)
+    monkeypatch.setattr(blearners, "_neuralpmp_cls", lambda: FakeHamiltonianModel)
     register_model(ModelSpec("test_zero", "Stand-in zero", "test_zero", seeded=False), _zero_runner)
     register_model(ModelSpec("test_broken", "Stand-in broken", "test_broken"), _broken_runner)
-    harness.FAMILIES["oracle"] = _best_constant_runner
-    # the report module imported MODELS by name: keep it in sync
-    import pmp_agents.benchmark.report as report
-
-    monkeypatch.setattr(report, "MODELS", harness.MODELS)
+    brun.FAMILIES["oracle"] = _best_constant_runner
+    yield
+    # the registry dicts are shared by every module that imported them: restore in place
+    bconfig.MODELS.clear()
+    bconfig.MODELS.update(saved_models)
+    brun.FAMILIES.clear()
+    brun.FAMILIES.update(saved_families)
 
 
 def _config(tmp_path, models, **kw):
@@ -112,6 +111,12 @@ def _config(tmp_path, models, **kw):
         out=str(tmp_path / "out"),
         verbose=False,
         tensorboard=False,
+        engine="inline",
+        seeds=[0],
+        curve_budgets=[50, 100],
+        n_curve=8,
+        matched_budget=None,
+        max_failures=0,
     )
     base.update(kw)
     return BenchmarkConfig(**base)
@@ -144,7 +149,7 @@ def test_rows_metrics_gap_and_failure(tmp_path, standins):
     j0, js = zero.mean_total_cost, oracle.mean_total_cost
     assert zero.optimality_gap == pytest.approx(j0 / js - 1) and oracle.optimality_gap == 0.0
     # learned flow only for Hamiltonian rows; shared by the modes of one model
-    assert zero.learned_flow is None and oracle.env_queries is None
+    assert zero.learned_flow is None and oracle.f_evals is None
     full = rows["NeuralPMP [open_loop]"]
     flow_qT = FakeHamiltonianModel.learned_flow(
         type("M", (), {"gain": 2.0, "problem": problem})(), q0
@@ -152,10 +157,14 @@ def test_rows_metrics_gap_and_failure(tmp_path, standins):
     expected = float(problem.eval_cost(flow_qT).mean())
     assert full.learned_flow["eval_cost"].mean[-1] == pytest.approx(expected)
     assert rows["NeuralPMP [costate_feedback (default)]"].learned_flow == full.learned_flow
-    # phase 1 and the full model come from one training; env queries = phase-1 queries
-    assert rows["NeuralPMP-phase1 [open_loop]"].env_queries == 100
-    assert full.env_queries == 100 and full.extra["completed_phases"] == ["forward", "backward"]
-    assert rows["Random Hamiltonian [open_loop]"].env_queries == 0
+    # phase 1 and the full model come from one training; f evals = model.num_timesteps
+    assert rows["NeuralPMP-phase1 [open_loop]"].f_evals == 100
+    assert full.f_evals == 200 and full.extra["completed_phases"] == ["forward", "backward"]
+    assert rows["Random Hamiltonian [open_loop]"].f_evals == 0
+    # the curve: on the default mode's row, at the grid points the count crossed
+    default = rows["NeuralPMP [costate_feedback (default)]"]
+    assert default.curve["budget"] == [50, 100] and full.curve is None
+    assert default.curve["f_evals"] == [100, 100] and len(default.curve["J"]) == 2
     md = render_markdown(res)
     assert "FAILED: ImportError: stand-in row that is not available yet" in md
     assert "**Learned flow**" in md and "paper Table 1" in md
@@ -169,13 +178,25 @@ def test_results_json_round_trip(tmp_path, standins):
     res = run_benchmark(cfg, write=False)
     path = res.save(tmp_path / "r.json")
     raw = json.loads(path.read_text())
-    assert raw["schema"] == "pmp-agents-benchmark/1"
+    assert raw["schema"] == "pmp-agents-benchmark/2"
     assert raw["protocol"]["n_test_states"] == 40 and raw["protocol"]["seeds"] == [0, 1]
     assert raw["versions"]["torch"] and raw["versions"]["numpy"] == np.__version__
     back = load_results(path)
     assert back.to_dict() == raw
     assert back == BenchmarkResults.from_dict(res.to_dict())
     assert [r.name for r in back.envs[0].rows] == [r.name for r in res.envs[0].rows]
+    # a v1 file (one seed, "env_queries") still loads; its count is kept aside
+    v1 = json.loads(json.dumps(raw))
+    v1["schema"] = "pmp-agents-benchmark/1"
+    v1["config"]["jobs"] = 2
+    for row in v1["envs"][0]["rows"]:
+        for key in ("f_evals", "env_steps", "access_counts", "curve"):
+            row.pop(key)
+        row["env_queries"] = 7
+    (tmp_path / "v1.json").write_text(json.dumps(v1))
+    old = load_results(tmp_path / "v1.json")
+    assert old.envs[0].rows[0].extra["v1_env_queries"] == 7 and old.envs[0].rows[0].curve is None
+    render_markdown(old)
     raw["schema"] = "something-else"
     (tmp_path / "bad.json").write_text(json.dumps(raw))
     with pytest.raises(ValueError, match="schema"):
@@ -206,6 +227,8 @@ def test_cli_writes_all_outputs_and_regenerates(tmp_path, standins, capsys):
         "--docs",
         str(docs),
         "--quiet",
+        "--engine",
+        "inline",
     ]
     assert main(argv) == 0
     for name in ("results.json", "results.md", "Pendulum-cont.png"):
@@ -215,8 +238,9 @@ def test_cli_writes_all_outputs_and_regenerates(tmp_path, standins, capsys):
     text = docs.read_text()
     assert "Why the two metrics differ" in text and "benchmarks/Pendulum-cont.png" in text
     res = load_results(out / "results.json")
-    assert res.config.quick and res.config.n_test == 30 and res.config.budget == 1000
-    assert res.command[-1] == "--quiet"
+    assert res.config.quick and res.config.n_test == 30 and res.config.budget == 4000
+    assert res.config.seeds == [0] and res.config.engine == "inline"
+    assert res.command[-3:] == ["--quiet", "--engine", "inline"]
     # regenerating from the JSON rewrites the same tables without running anything
     (out / "results.md").unlink()
     assert main(["--from-json", str(out / "results.json")]) == 0
@@ -236,7 +260,7 @@ def test_env_spec_and_model_parsing():
         EnvSpec.parse("Pendulum-cont:gravity=3")
     assert parse_models("sb3") == ["ppo", "ppo_time", "sac", "sac_time"]
     assert parse_models(["oracle,zero"]) == ["zero", "oracle"]  # registry order
-    assert len(parse_models("all")) == len(harness.MODELS)
+    assert len(parse_models("all")) == len(bconfig.MODELS)
     with pytest.raises(ValueError, match="valid"):
         parse_models("dqn")
 
@@ -256,13 +280,15 @@ def test_quick_real_baseline_rows(tmp_path):
         str(out),
         "--quiet",
         "--no-tensorboard",
+        "--engine",
+        "inline",
     ]
     assert main(argv) == 0
     res = load_results(out)
     rows = {r.key: r for r in res.envs[0].rows}
     assert all(r.ok for r in rows.values()), [r.error for r in rows.values()]
     assert rows["oracle"].mean_total_cost < rows["zero"].mean_total_cost
-    assert rows["zero"].optimality_gap > 0 and rows["random"].env_queries == 0
+    assert rows["zero"].optimality_gap > 0 and rows["random"].f_evals == 0
     assert len(rows["zero"].true_dynamics["eval_cost"].mean) == 21
     assert (out / "Pendulum-cont.png").exists() and (out / "results.md").exists()
 
@@ -271,7 +297,7 @@ def test_quick_real_baseline_rows(tmp_path):
 def test_full_quick_run_every_row(tmp_path):
     """`--quick` with every row on the paper's three envs: nothing fails, all outputs exist."""
     out = tmp_path / "quick"
-    assert main(["--quick", "--out", str(out), "--quiet", "--jobs", "2"]) == 0
+    assert main(["--quick", "--out", str(out), "--quiet"]) == 0
     res = load_results(out)
     assert [e.spec.env_id for e in res.envs] == [
         "MountainCar-cont",
@@ -281,8 +307,61 @@ def test_full_quick_run_every_row(tmp_path):
     for env in res.envs:
         failed = [(r.name, r.error) for r in env.rows if not r.ok]
         assert not failed, failed
-        assert {r.key for r in env.rows} == set(harness.MODELS)
+        assert {r.key for r in env.rows} == set(bconfig.MODELS)
         assert (out / f"{env.spec.slug}.png").exists()
-        flows = [r for r in env.rows if harness.MODELS[r.key].hamiltonian]
+        flows = [r for r in env.rows if bconfig.MODELS[r.key].hamiltonian]
         assert flows and all(r.learned_flow is not None for r in flows)
     assert list((out / "tensorboard").rglob("events.out.tfevents*"))
+
+
+def test_cli_neuralpmp_params_file(tmp_path, standins):
+    """--neuralpmp-params YAML: kwargs of the default-preset rows (not the paper preset)."""
+    params = tmp_path / "best.yaml"
+    params.write_text("# tuned\nlearning_rate: 0.01\nbatch_size: 64\n")
+    FakeHamiltonianModel.constructed.clear()
+    argv = [
+        "--env", "Pendulum-cont", "--models", "neuralpmp,random_hamiltonian_paper",
+        "--quick", "--n-test", "12", "--out", str(tmp_path / "out"), "--quiet",
+        "--engine", "inline", "--no-tensorboard", "--neuralpmp-params", str(params),
+    ]  # fmt: skip
+    assert main(argv) == 0
+    assert load_results(tmp_path / "out").config.neuralpmp_params == {
+        "learning_rate": 0.01, "batch_size": 64,
+    }  # fmt: skip
+    kwargs = dict(FakeHamiltonianModel.constructed)
+    assert kwargs["ours"] == {"learning_rate": 0.01, "batch_size": 64} and kwargs["paper"] == {}
+    with pytest.raises(FileNotFoundError, match="pmp_agents.tune"):
+        main([*argv[:-1], str(tmp_path / "missing.yaml")])
+
+
+def test_inline_engine_retries_a_failing_trial(tmp_path, standins):
+    calls = []
+
+    def flaky(ctx, keys):
+        calls.append(ctx.seed)
+        if len(calls) == 1:
+            raise RuntimeError("transient failure")
+        return _zero_runner(ctx, keys)
+
+    register_model(ModelSpec("test_flaky", "Stand-in flaky", "test_flaky"), flaky)
+    res = run_benchmark(_config(tmp_path, ["test_flaky"], max_failures=1), write=False)
+    assert calls == [0, 0] and res.envs[0].rows[0].ok
+    res = run_benchmark(_config(tmp_path, ["test_broken"], max_failures=2), write=False)
+    row = res.envs[0].rows[0]
+    assert not row.ok and row.extra["attempts"] == 3 and "ImportError" in row.traceback
+
+
+def test_resume_keeps_finished_trials_of_the_same_settings(tmp_path, standins):
+    models = ["test_zero", "neuralpmp"]
+    first = run_benchmark(_config(tmp_path, models, resume=True), write=False)
+    assert first.machine["engine"]["resumed_trials"] == 0
+    records = sorted((tmp_path / "out" / "trials").rglob("*.json"))
+    stamps = [json.loads(p.read_text())["finished"] for p in records]
+    again = run_benchmark(_config(tmp_path, models, resume=True), write=False)
+    assert again.machine["engine"]["resumed_trials"] == 2
+    assert [json.loads(p.read_text())["finished"] for p in records] == stamps
+    assert render_markdown(again, timings=False) == render_markdown(first, timings=False)
+    # other settings (here the test set) make the old records stale: run again
+    other = run_benchmark(_config(tmp_path, models, resume=True, n_test=30), write=False)
+    assert other.machine["engine"]["resumed_trials"] == 0
+    assert other.envs[0].rows[0].true_dynamics["total_cost"].n == 30
