@@ -15,7 +15,6 @@ A new problem only has to implement :meth:`ControlProblem.dynamics`,
 
 from __future__ import annotations
 
-import functools
 import importlib
 import math
 from collections.abc import Sequence
@@ -25,6 +24,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
+
+from .substeps import measured_substeps
 
 __all__ = ["ControlProblem", "ControlEnv", "resolve_problem"]
 
@@ -94,10 +95,7 @@ class ControlProblem:
                 substeps = self.default_substeps
             else:
                 key = self.config_for_substeps()
-                try:
-                    substeps = _measured_substeps(type(self), key)
-                except TypeError:  # unhashable kwargs: measure without the cache
-                    substeps = _measured_substeps.__wrapped__(type(self), key)
+                substeps = measured_substeps(type(self), key)
         if int(substeps) != substeps or substeps < 1:
             raise ValueError(f"substeps must be a positive integer; received {substeps!r}.")
         self.substeps = int(substeps)
@@ -349,13 +347,6 @@ class ControlProblem:
     def render_state(self, gym_env: gym.Env, q: np.ndarray, u: np.ndarray | None) -> None:
         """Copy ``q`` (and the last control) into a Gymnasium classic-control env."""
         gym_env.unwrapped.state = np.array(q, dtype=np.float64)
-
-
-@functools.lru_cache(maxsize=64)
-def _measured_substeps(cls: type, cfg: tuple[tuple[str, Any], ...]) -> int:
-    from .substeps import measure_substeps
-
-    return measure_substeps(cls(**dict(cfg), substeps=1))
 
 
 def resolve_problem(problem: Any, **kwargs: Any) -> ControlProblem:

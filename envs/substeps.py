@@ -1,13 +1,21 @@
-"""How the default RK4 substeps of each problem are measured."""
+"""How the default RK4 substeps of each problem are measured.
+
+This module depends on nothing else in :mod:`pmp_agents.envs` at import time (it only uses
+the problem objects it is given), so :mod:`pmp_agents.envs.core` can import it.
+"""
 
 from __future__ import annotations
+
+import functools
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from .core import ControlProblem
+if TYPE_CHECKING:  # pragma: no cover - annotations only
+    from .core import ControlProblem
 
-__all__ = ["measure_substeps"]
+__all__ = ["measure_substeps", "measured_substeps"]
 
 
 def measure_substeps(
@@ -45,3 +53,18 @@ def measure_substeps(
         if err <= tol:
             return s
     return max_substeps
+
+
+@functools.lru_cache(maxsize=64)
+def _measured_substeps_cached(cls: type, cfg: tuple[tuple[str, Any], ...]) -> int:
+    return measure_substeps(cls(**dict(cfg), substeps=1))
+
+
+def measured_substeps(cls: type, cfg: tuple[tuple[str, Any], ...]) -> int:
+    """:func:`measure_substeps` of ``cls(**dict(cfg))``, cached per class and config (the
+    default substeps of a problem built with a non-default ``dt``); configs with unhashable
+    values are measured without the cache."""
+    try:
+        return _measured_substeps_cached(cls, cfg)
+    except TypeError:  # unhashable kwargs
+        return measure_substeps(cls(**dict(cfg), substeps=1))
