@@ -113,6 +113,7 @@ ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
         "dp_bounds": [[-1.7, 2.7], [-0.09, 0.09]],
     },
     "LQRUnevenProblem": {"inits": ["zero"], "max_iters": 100},
+    "LQRNProblem": {"inits": ["zero"], "max_iters": 200},
     "default": {"inits": ["zero", "random", "random"], "max_iters": 300},
 }
 
@@ -129,10 +130,15 @@ CONVERGED_KKT = 1e-5
 
 
 def _settings_for(problem: ControlProblem) -> dict[str, Any]:
-    name = type(problem).__name__
+    """The :data:`ORACLE_SETTINGS` entry of the first class in the problem's MRO that has
+    one (so ``LQRn8Problem`` uses ``LQRNProblem``'s and ``MountainCarLongProblem``
+    MountainCar's), with MountainCar's long-horizon entry for any horizon > 10."""
+    name = next(
+        (c.__name__ for c in type(problem).__mro__ if c.__name__ in ORACLE_SETTINGS), "default"
+    )
     if name == "MountainCarProblem" and problem.horizon > 10.0:
         name = "MountainCarProblem@long"
-    return dict(ORACLE_SETTINGS.get(name, ORACLE_SETTINGS["default"]))
+    return dict(ORACLE_SETTINGS[name])
 
 
 def _box(problem: ControlProblem) -> tuple[torch.Tensor, torch.Tensor]:

@@ -13,20 +13,45 @@ from typing import Any
 
 import gymnasium as gym
 
+from .acrobot import AcrobotProblem
 from .core import ControlEnv, ControlProblem, resolve_problem
 from .lqr import LQRUnevenProblem, RiccatiSolution, solve_riccati
+from .lqr_n import (
+    LQRn2Problem,
+    LQRn4Problem,
+    LQRn8Problem,
+    LQRn16Problem,
+    LQRn32Problem,
+    LQRn64Problem,
+    LQRNProblem,
+    ZOHRiccatiSolution,
+)
+from .mountaincar_long import MountainCarLongProblem
 from .problems import CartPoleProblem, MountainCarProblem, PendulumProblem, ScalarFormProblem
+from .quadrotor import Quadrotor2DProblem
 from .rollout import Rollout, rollout
 from .substeps import measure_substeps
+from .swingup import CartPoleSwingUpProblem
 
 __all__ = [
     "ENV_IDS",
+    "AcrobotProblem",
     "CartPoleProblem",
+    "CartPoleSwingUpProblem",
     "ControlEnv",
     "ControlProblem",
+    "LQRNProblem",
     "LQRUnevenProblem",
+    "LQRn16Problem",
+    "LQRn2Problem",
+    "LQRn32Problem",
+    "LQRn4Problem",
+    "LQRn64Problem",
+    "LQRn8Problem",
+    "MountainCarLongProblem",
     "MountainCarProblem",
     "PendulumProblem",
+    "Quadrotor2DProblem",
     "RiccatiSolution",
     "Rollout",
     "ScalarFormProblem",
@@ -37,6 +62,7 @@ __all__ = [
     "resolve_problem",
     "rollout",
     "solve_riccati",
+    "ZOHRiccatiSolution",
 ]
 
 #: registered id -> problem class
@@ -45,6 +71,16 @@ ENV_IDS: dict[str, type[ControlProblem]] = {
     "CartPole-cont": CartPoleProblem,
     "MountainCar-cont": MountainCarProblem,
     "LQR-uneven": LQRUnevenProblem,
+    "MountainCarLong-cont": MountainCarLongProblem,
+    "CartPoleSwingUp-cont": CartPoleSwingUpProblem,
+    "Acrobot-cont": AcrobotProblem,
+    "Quadrotor2D-cont": Quadrotor2DProblem,
+    "LQR-n2": LQRn2Problem,
+    "LQR-n4": LQRn4Problem,
+    "LQR-n8": LQRn8Problem,
+    "LQR-n16": LQRn16Problem,
+    "LQR-n32": LQRn32Problem,
+    "LQR-n64": LQRn64Problem,
 }
 
 

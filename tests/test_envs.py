@@ -126,7 +126,10 @@ def test_reset_options_state_and_split(env_id):
     assert env.step_index == 0 and info["t"] == 0.0
     test = np.array([env.reset(seed=i, options={"split": "test"})[0] for i in range(200)])
     ref = pb.sample_initial_states(20000, "test", np.random.default_rng(0)).numpy()
-    assert np.all(test.min(0) >= ref.min(0) - 1e-6) and np.all(test.max(0) <= ref.max(0) + 1e-6)
+    # margin: with many state components (LQR-n64) one of 200 draws may pass the extreme of
+    # the 20000 reference draws by ~range/20000
+    tol = 1e-6 + 1e-3 * (ref.max(0) - ref.min(0))
+    assert np.all(test.min(0) >= ref.min(0) - tol) and np.all(test.max(0) <= ref.max(0) + tol)
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -161,7 +164,7 @@ def test_render_human(env_id):
     env = quiet_make(env_id, render_mode="human")  # headless: SDL_VIDEODRIVER=dummy
     env.reset(seed=0)
     assert env.render() is None
-    env.step(np.zeros(1, np.float32))
+    env.step(np.zeros(env.action_space.shape, np.float32))
     env.close()
 
 

@@ -89,7 +89,7 @@ def test_shared_control_sequence_is_broadcast_and_dtype_kept():
 @pytest.mark.parametrize("env_id", IDS)
 def test_rollout_is_differentiable(env_id):
     """gradcheck of J with respect to q0 and the controls (inside the box), over 4 steps."""
-    pb = ENV_IDS[env_id]() if env_id == "LQR-uneven" else ENV_IDS[env_id](horizon=0.2)
+    pb = ENV_IDS[env_id]() if env_id == "LQR-uneven" else ENV_IDS[env_id](horizon=0.2, dt=0.05)
     q0 = pb.sample_initial_states(2, "test", np.random.default_rng(4)).requires_grad_(True)
     controls = (0.7 * random_controls(pb, 2, seed=5) / 1.3).requires_grad_(True)
 
