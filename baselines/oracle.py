@@ -114,6 +114,9 @@ ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     },
     "LQRUnevenProblem": {"inits": ["zero"], "max_iters": 100},
     "LQRNProblem": {"inits": ["zero"], "max_iters": 200},
+    "CartPoleSwingUpProblem": {"inits": ["zero", "bang-search"], "max_iters": 150},
+    "AcrobotProblem": {"inits": ["bang-search", "bang-search"], "max_iters": 150},
+    "Quadrotor2DProblem": {"inits": ["zero"], "max_iters": 200},
     "default": {"inits": ["zero", "random", "random"], "max_iters": 300},
 }
 
@@ -189,6 +192,9 @@ def initial_controls(
 
         with torch.no_grad():
             return rollout(problem, q0, policy=feedback, compute_eval=False).controls.clone()
+    if name.startswith("bang-search"):
+        segments = int(name.split("-", 2)[2]) if name.count("-") == 2 else 20
+        return _bang_bang_search(problem, q0, segments, rng)
     if name == "energy-capture":
         return _mountaincar_energy_capture(problem, q0)
     if name == "dp":
@@ -201,9 +207,46 @@ def initial_controls(
         return grid_dp_controls(problem, q0, bounds)
     raise ValueError(
         f"unknown initial guess {name!r}; valid: 'zero', 'const+', 'const-', 'random', "
-        "'switch-<fraction>', 'pump-feedback', 'energy-capture' (MountainCar only), 'dp' "
-        "(problems with a 2-D state, scalar control and dp_bounds in ORACLE_SETTINGS)."
+        "'switch-<fraction>', 'pump-feedback', 'bang-search' or 'bang-search-<segments>', "
+        "'energy-capture' (MountainCar only), 'dp' (problems with a 2-D state, scalar "
+        "control and dp_bounds in ORACLE_SETTINGS)."
     )
+
+
+#: random bang-bang schedules tried per state by the ``"bang-search"`` initial guess
+BANG_SEARCH_SAMPLES = 2048
+
+
+def _bang_bang_search(
+    problem: ControlProblem, q0: torch.Tensor, segments: int, rng: np.random.Generator
+) -> torch.Tensor:
+    """The best of :data:`BANG_SEARCH_SAMPLES` random bang-bang schedules per state.
+
+    The horizon is cut into ``segments`` equal pieces (by control index); on each piece
+    every control component is ``0.9·low`` or ``0.9·high`` of the box (relative to its
+    centre), drawn at random from ``rng``. All schedules of all states are rolled out as one
+    batch without gradients (cheap: the batch size barely changes the cost of a rollout),
+    and the cheapest ``J`` per state is kept. A global, if coarse, guess for swing-ups,
+    where L-BFGS from zero control stalls in the hanging basin.
+    """
+    if segments < 1:
+        raise ValueError(f"'bang-search-<segments>' needs segments >= 1; received {segments}.")
+    low, high = _box(problem)
+    centre, half = 0.5 * (low + high), 0.5 * (high - low)
+    b, n_steps, m = q0.shape[0], problem.num_steps, problem.control_dim
+    k = BANG_SEARCH_SAMPLES
+    signs = torch.as_tensor(rng.choice([-1.0, 1.0], size=(b * k, segments, m)))
+    piece = torch.div(torch.arange(n_steps) * segments, n_steps, rounding_mode="floor")
+    u = centre + 0.9 * half * signs[:, piece]  # [B·K, N, m]
+    u = u.reshape(b, k, n_steps, m)
+    best = []
+    chunk = max(1, 16384 // k)  # states per rollout: bounds the memory of the stored states
+    with torch.no_grad():
+        for i in range(0, b, chunk):
+            q = q0[i : i + chunk].repeat_interleave(k, 0)
+            cost = rollout(problem, q, controls=u[i : i + chunk].reshape(-1, n_steps, m))
+            best.append(cost.total_cost.reshape(-1, k).argmin(1))
+    return u[torch.arange(b), torch.cat(best)].clone()
 
 
 def grid_dp_controls(

@@ -41,14 +41,15 @@ class Quadrotor2DProblem(ScalarFormProblem):
     ``−∫ l dt`` per step and ``−g(q_T)`` at the end, the target being hover at rest at the
     origin::
 
-        l(q, u) = ½ (x² + z² + φ²) + 0.01 (u_1² + u_2²)
+        l(q, u) = ½ (x² + z² + φ²) + 0.1 (u_1² + u_2²)
         g(q) = 5 (x² + z² + φ²) + ẋ² + ż² + φ̇²
 
-    ``control_weights = (0.01, 0.01)`` (exact ``u*``); ``eval = g``.
+    ``control_weights = (0.1, 0.1)`` (exact ``u*``); ``eval = g``.
 
     ## Starting State
     Train: ``x, z ∈ U(−1, 1)`` m, ``φ ∈ U(−0.3, 0.3)``, velocities ``U(−0.5, 0.5)``; test:
-    ``x, z ∈ U(−2, 2)``, ``φ ∈ U(−0.6, 0.6)``, velocities ``U(−1, 1)``.
+    1.5 times wider (``x, z ∈ U(−1.5, 1.5)``, ``φ ∈ U(−0.45, 0.45)``, velocities
+    ``U(−0.75, 0.75)``).
 
     ## Episode End
     ``terminated`` after ``T/dt = 60`` steps (``T = 3 s``, ``dt = 0.05 s``; RK4 substeps
@@ -68,7 +69,7 @@ class Quadrotor2DProblem(ScalarFormProblem):
     hover_thrust: ClassVar[float] = 0.5 * 1.0 * 9.81
     control_low = (-0.5 * 9.81, -0.5 * 9.81)
     control_high = (0.5 * 9.81, 0.5 * 9.81)
-    control_weights = (0.01, 0.01)
+    control_weights = (0.1, 0.1)
     default_horizon = 3.0
     default_dt = 0.05
     default_substeps = 3
@@ -87,7 +88,7 @@ class Quadrotor2DProblem(ScalarFormProblem):
     def _l(self, q, u, ops):
         h = self.hover_thrust
         u1, u2 = ops.clip(u[0], -h, h), ops.clip(u[1], -h, h)
-        return 0.5 * (q[0] ** 2 + q[1] ** 2 + q[2] ** 2) + 0.01 * (u1**2 + u2**2)
+        return 0.5 * (q[0] ** 2 + q[1] ** 2 + q[2] ** 2) + 0.1 * (u1**2 + u2**2)
 
     def _g(self, q, ops):
         x, z, phi, xdot, zdot, phidot = q
@@ -95,6 +96,6 @@ class Quadrotor2DProblem(ScalarFormProblem):
 
     def sample_initial_states(self, n, split="train", rng=None):
         _check_split(split)
-        s = 1.0 if split == "train" else 2.0
+        s = 1.0 if split == "train" else 1.5
         half = np.array([1.0, 1.0, 0.3, 0.5, 0.5, 0.5]) * s
         return torch.as_tensor(_uniform(rng, n, -half, half), dtype=torch.float64)
