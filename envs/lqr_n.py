@@ -123,7 +123,8 @@ class LQRNProblem(ControlProblem):
     recursion.
 
     ## Action Space
-    ``Box(−u_max, u_max, (m,))`` with ``u_max`` = 1.5 × the largest ``|u_k,i|`` the
+    ``Box(−u_max, u_max, (m,))`` with ``u_max`` (21, 14, 30, 34, 41, 57 for n = 2, 4, 8, 16,
+    32, 64) = 1.5 × the largest ``|u_k,i|`` the
     Riccati-optimal controls take from any state of the test cube ``[−1, 1]ⁿ`` (exact: the
     ℓ1-norm of the rows of ``K_k Φ_k``, ``Φ_k`` the closed-loop transition), rounded up to an
     integer: the box never binds on either split, so the Riccati optimum is the constrained
@@ -214,6 +215,35 @@ class LQRNProblem(ControlProblem):
         _check_split(split)
         a = 0.5 if split == "train" else 1.0
         return torch.as_tensor(_uniform(rng, n, (-a,) * self.n, (a,) * self.n), dtype=torch.float64)
+
+    def _step_single(self, q: np.ndarray, u: np.ndarray, duration: float):
+        """The env's step in numpy (the same RK4 as :meth:`integrate_interval`, without
+        torch's per-op overhead for one state)."""
+        a = self._a_np
+        uc = np.clip(u, self._low_np, self._high_np)
+        bu = self._b_np @ uc
+        cu = 0.5 * CONTROL_WEIGHT * float(uc @ uc)
+        h = duration / self.substeps
+        half, sixth = 0.5 * h, h / 6.0
+        x, cost = q.astype(np.float64), 0.0
+        for _ in range(self.substeps):
+            k1 = a @ x + bu
+            x2 = x + half * k1
+            k2 = a @ x2 + bu
+            x3 = x + half * k2
+            k3 = a @ x3 + bu
+            x4 = x + h * k3
+            k4 = a @ x4 + bu
+            c1, c2, c3, c4 = (0.5 * float(y @ y) + cu for y in (x, x2, x3, x4))
+            x = x + sixth * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            cost += sixth * (c1 + 2.0 * c2 + 2.0 * c3 + c4)
+        return x, cost, self._terminal_single(x)
+
+    def _terminal_single(self, q: np.ndarray) -> float:
+        return 0.5 * TERMINAL_WEIGHT * float(q @ q)
+
+    def _eval_single(self, q: np.ndarray) -> float:
+        return self._terminal_single(q)
 
     # ------------------------------------------------------------------ exact optimum
     def _solve_riccati(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

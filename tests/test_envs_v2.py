@@ -234,7 +234,7 @@ def test_exact_optimal_control_is_the_argmin(env_id):
     assert torch.any(u_star == high) and torch.any((u_star > low) & (u_star < high))
 
 
-@pytest.mark.parametrize("env_id", LQR_IDS[:3] + ["Quadrotor2D-cont"])
+@pytest.mark.parametrize("env_id", LQR_IDS[:3] + ["Quadrotor2D-cont", "CartPoleSwingUp-cont"])
 def test_analytic_or_default_f_u_matches_autograd(env_id):
     pb = get_problem(env_id)
     q = states(pb, 8, seed=9)
