@@ -103,6 +103,23 @@ class OracleResult:
 #:   (+3.7-4.0%; 150-170 s on a loaded machine: one fwd+bwd of 200 steps x 2 substeps costs
 #:   0.9 s for 200 states).
 #: - LQR-uneven: convex quadratic; one restart.
+#: - LQR-n (issue 12; 32 test states): convex quadratic; one restart from u=0 reaches the
+#:   exact zero-order-hold Riccati optimum (``problem.riccati_optimum``) within the env's
+#:   RK4 error: max relative gap 1.4e-7 / 2.1e-6 / 4.0e-8 / 6.0e-7 / 5.5e-7 / 4.4e-7 for
+#:   n = 2 / 4 / 8 / 16 / 32 / 64, all states KKT < 4.2e-7, 73-170 iterations, 4-17 CPU s.
+#: - CartPoleSwingUp (T=4, 80 steps): non-convex (swing direction, number of pumps). L-BFGS
+#:   from u=0 already leaves the hanging basin: u=0 / random / const+ restarts all ended at
+#:   J 0.02-0.3 per state on 16 test states (zero control 20.1), but they converge slowly
+#:   (KKT 1e-1-1 after 150 iterations: many controls sit on the bounds, where u = c + h·sin z
+#:   is flat) and disagree per state by ~0.03. With the default ["zero", "bang-search"],
+#:   150 iterations: J 0.061 (restarts 0.070 / 0.145; final g 0.0017), KKT median 0.086,
+#:   max 1.7 (none converged to 1e-5): a swing-up, not a certified optimum; 134 CPU s.
+#: - Acrobot (T=5, 100 steps, |τ| ≤ 5): L-BFGS from u=0, random or const+ stalled at mean
+#:   J ≈ 9.7 after 75 iterations (8 states, zero control 20.0); "pump-feedback"
+#:   (u = 4.5·sign(θ̇2)) only spins link 2 (tip never above 0.14, J ≥ 204). "bang-search"
+#:   (best of 2048 random 20-piece bang-bang schedules, J 2.5) is the basin L-BFGS needs.
+#: - Quadrotor2D (T=3, 60 steps): from u=0 (hover thrust); J falls from 2508 (zero
+#:   control, 16 states) to 1.8 in 50 iterations, slowly afterwards.
 ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     "PendulumProblem": {"inits": ["zero"], "max_iters": 200},
     "CartPoleProblem": {"inits": ["zero"], "max_iters": 300},

@@ -185,7 +185,7 @@ def test_unknown_id_lists_the_valid_ones():
     for env_id in IDS:
         assert env_id in str(err.value)
     with pytest.raises(ValueError, match="valid ids"):
-        penvs.get_problem("Acrobot-cont")
+        penvs.get_problem("Hopper-cont")
 
 
 @pytest.mark.parametrize(
