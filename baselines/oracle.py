@@ -118,6 +118,9 @@ class OracleResult:
 #:   J ≈ 9.7 after 75 iterations (8 states, zero control 20.0); "pump-feedback"
 #:   (u = 4.5·sign(θ̇2)) only spins link 2 (tip never above 0.14, J ≥ 204). "bang-search"
 #:   (best of 2048 random 20-piece bang-bang schedules, J 2.5) is the basin L-BFGS needs.
+#:   Default two "bang-search" draws, 150 iterations, 16 states: J 0.549 (restarts 0.580 /
+#:   0.705, per-state spread median 25%; final g 0.043), KKT median 0.011, max 0.39 (none
+#:   converged to 1e-5); 273 CPU s.
 #: - Quadrotor2D (T=3, 60 steps): from u=0 (hover thrust); J falls from 2508 (zero
 #:   control, 16 states) to 1.8 in 50 iterations, slowly afterwards.
 ORACLE_SETTINGS: dict[str, dict[str, Any]] = {

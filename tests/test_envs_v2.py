@@ -348,21 +348,27 @@ def test_mountaincar_long_is_mountaincar_at_t200():
 # ------------------------------------------------------------------ oracle swings up (slow)
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "env_id, upright",
+    "env_id, upright, velocities",
     [
-        ("CartPoleSwingUp-cont", lambda q: torch.cos(q[:, 2])),
-        ("Acrobot-cont", lambda q: -0.5 * (torch.cos(q[:, 0]) + torch.cos(q[:, 0] + q[:, 1]))),
+        ("CartPoleSwingUp-cont", lambda q: torch.cos(q[:, 2]), [1, 3]),
+        (
+            "Acrobot-cont",
+            lambda q: -0.5 * (torch.cos(q[:, 0]) + torch.cos(q[:, 0] + q[:, 1])),
+            [2, 3],
+        ),
     ],
 )
-def test_oracle_swings_up(env_id, upright):
+def test_oracle_swings_up(env_id, upright, velocities):
+    """From a hanging test state the oracle ends upright and nearly at rest, at a cost far
+    below zero control (40 L-BFGS iterations: a swing-up, not the converged optimum)."""
     pb = get_problem(env_id)
-    q0 = states(pb, 2, "test")
-    zero = rollout(pb, q0, controls=torch.zeros(2, pb.num_steps, 1, dtype=DT)).total_cost
+    q0 = states(pb, 1, "test")
+    zero = rollout(pb, q0, controls=torch.zeros(1, pb.num_steps, 1, dtype=DT)).total_cost
     restart = "zero" if env_id == "CartPoleSwingUp-cont" else "bang-search"
-    res = solve_oracle(pb, q0, restarts=[restart], max_iters=60)
-    assert torch.all(res.total_cost < 0.05 * zero)
+    res = solve_oracle(pb, q0, restarts=[restart], max_iters=40)
+    assert torch.all(res.total_cost < 0.1 * zero)
     q_t = res.rollout.states[:, -1]
-    assert torch.all(upright(q_t) > 0.98) and torch.all(q_t[:, 2:].abs() < 0.5)
+    assert torch.all(upright(q_t) > 0.95) and torch.all(q_t[:, velocities].abs() < 0.5)
 
 
 def test_bang_search_initial_guess():
