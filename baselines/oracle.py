@@ -121,8 +121,10 @@ class OracleResult:
 #:   Default two "bang-search" draws, 150 iterations, 16 states: J 0.549 (restarts 0.580 /
 #:   0.705, per-state spread median 25%; final g 0.043), KKT median 0.011, max 0.39 (none
 #:   converged to 1e-5); 273 CPU s.
-#: - Quadrotor2D (T=3, 60 steps): from u=0 (hover thrust); J falls from 2508 (zero
-#:   control, 16 states) to 1.8 in 50 iterations, slowly afterwards.
+#: - Quadrotor2D (T=3, 60 steps): from u=0 (hover thrust), 200 iterations, 16 states:
+#:   J 0.763 (zero control 2508; final g 0.014), KKT median 0.67, max 3.7 (none converged:
+#:   aggressive manoeuvres put thrusts on the bounds), 182 CPU s. A random restart (8
+#:   states) ended at mean J 80 vs 0.435 from u=0 and never won a state: one restart.
 ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     "PendulumProblem": {"inits": ["zero"], "max_iters": 200},
     "CartPoleProblem": {"inits": ["zero"], "max_iters": 300},
