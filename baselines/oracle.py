@@ -103,6 +103,28 @@ class OracleResult:
 #:   (+3.7-4.0%; 150-170 s on a loaded machine: one fwd+bwd of 200 steps x 2 substeps costs
 #:   0.9 s for 200 states).
 #: - LQR-uneven: convex quadratic; one restart.
+#: - LQR-n (issue 12; 32 test states): convex quadratic; one restart from u=0 reaches the
+#:   exact zero-order-hold Riccati optimum (``problem.riccati_optimum``) within the env's
+#:   RK4 error: max relative gap 1.4e-7 / 2.1e-6 / 4.0e-8 / 6.0e-7 / 5.5e-7 / 4.4e-7 for
+#:   n = 2 / 4 / 8 / 16 / 32 / 64, all states KKT < 4.2e-7, 73-170 iterations, 4-17 CPU s.
+#: - CartPoleSwingUp (T=4, 80 steps): non-convex (swing direction, number of pumps). L-BFGS
+#:   from u=0 already leaves the hanging basin: u=0 / random / const+ restarts all ended at
+#:   J 0.02-0.3 per state on 16 test states (zero control 20.1), but they converge slowly
+#:   (KKT 1e-1-1 after 150 iterations: many controls sit on the bounds, where u = c + h·sin z
+#:   is flat) and disagree per state by ~0.03. With the default ["zero", "bang-search"],
+#:   150 iterations: J 0.061 (restarts 0.070 / 0.145; final g 0.0017), KKT median 0.086,
+#:   max 1.7 (none converged to 1e-5): a swing-up, not a certified optimum; 134 CPU s.
+#: - Acrobot (T=5, 100 steps, |τ| ≤ 5): L-BFGS from u=0, random or const+ stalled at mean
+#:   J ≈ 9.7 after 75 iterations (8 states, zero control 20.0); "pump-feedback"
+#:   (u = 4.5·sign(θ̇2)) only spins link 2 (tip never above 0.14, J ≥ 204). "bang-search"
+#:   (best of 2048 random 20-piece bang-bang schedules, J 2.5) is the basin L-BFGS needs.
+#:   Default two "bang-search" draws, 150 iterations, 16 states: J 0.549 (restarts 0.580 /
+#:   0.705, per-state spread median 25%; final g 0.043), KKT median 0.011, max 0.39 (none
+#:   converged to 1e-5); 273 CPU s.
+#: - Quadrotor2D (T=3, 60 steps): from u=0 (hover thrust), 200 iterations, 16 states:
+#:   J 0.763 (zero control 2508; final g 0.014), KKT median 0.67, max 3.7 (none converged:
+#:   aggressive manoeuvres put thrusts on the bounds), 182 CPU s. A random restart (8
+#:   states) ended at mean J 80 vs 0.435 from u=0 and never won a state: one restart.
 ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     "PendulumProblem": {"inits": ["zero"], "max_iters": 200},
     "CartPoleProblem": {"inits": ["zero"], "max_iters": 300},
@@ -113,6 +135,10 @@ ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
         "dp_bounds": [[-1.7, 2.7], [-0.09, 0.09]],
     },
     "LQRUnevenProblem": {"inits": ["zero"], "max_iters": 100},
+    "LQRNProblem": {"inits": ["zero"], "max_iters": 200},
+    "CartPoleSwingUpProblem": {"inits": ["zero", "bang-search"], "max_iters": 150},
+    "AcrobotProblem": {"inits": ["bang-search", "bang-search"], "max_iters": 150},
+    "Quadrotor2DProblem": {"inits": ["zero"], "max_iters": 200},
     "default": {"inits": ["zero", "random", "random"], "max_iters": 300},
 }
 
@@ -129,10 +155,15 @@ CONVERGED_KKT = 1e-5
 
 
 def _settings_for(problem: ControlProblem) -> dict[str, Any]:
-    name = type(problem).__name__
+    """The :data:`ORACLE_SETTINGS` entry of the first class in the problem's MRO that has
+    one (so ``LQRn8Problem`` uses ``LQRNProblem``'s and ``MountainCarLongProblem``
+    MountainCar's), with MountainCar's long-horizon entry for any horizon > 10."""
+    name = next(
+        (c.__name__ for c in type(problem).__mro__ if c.__name__ in ORACLE_SETTINGS), "default"
+    )
     if name == "MountainCarProblem" and problem.horizon > 10.0:
         name = "MountainCarProblem@long"
-    return dict(ORACLE_SETTINGS.get(name, ORACLE_SETTINGS["default"]))
+    return dict(ORACLE_SETTINGS[name])
 
 
 def _box(problem: ControlProblem) -> tuple[torch.Tensor, torch.Tensor]:
@@ -183,6 +214,9 @@ def initial_controls(
 
         with torch.no_grad():
             return rollout(problem, q0, policy=feedback, compute_eval=False).controls.clone()
+    if name.startswith("bang-search"):
+        segments = int(name.split("-", 2)[2]) if name.count("-") == 2 else 20
+        return _bang_bang_search(problem, q0, segments, rng)
     if name == "energy-capture":
         return _mountaincar_energy_capture(problem, q0)
     if name == "dp":
@@ -195,9 +229,46 @@ def initial_controls(
         return grid_dp_controls(problem, q0, bounds)
     raise ValueError(
         f"unknown initial guess {name!r}; valid: 'zero', 'const+', 'const-', 'random', "
-        "'switch-<fraction>', 'pump-feedback', 'energy-capture' (MountainCar only), 'dp' "
-        "(problems with a 2-D state, scalar control and dp_bounds in ORACLE_SETTINGS)."
+        "'switch-<fraction>', 'pump-feedback', 'bang-search' or 'bang-search-<segments>', "
+        "'energy-capture' (MountainCar only), 'dp' (problems with a 2-D state, scalar "
+        "control and dp_bounds in ORACLE_SETTINGS)."
     )
+
+
+#: random bang-bang schedules tried per state by the ``"bang-search"`` initial guess
+BANG_SEARCH_SAMPLES = 2048
+
+
+def _bang_bang_search(
+    problem: ControlProblem, q0: torch.Tensor, segments: int, rng: np.random.Generator
+) -> torch.Tensor:
+    """The best of :data:`BANG_SEARCH_SAMPLES` random bang-bang schedules per state.
+
+    The horizon is cut into ``segments`` equal pieces (by control index); on each piece
+    every control component is ``0.9·low`` or ``0.9·high`` of the box (relative to its
+    centre), drawn at random from ``rng``. All schedules of all states are rolled out as one
+    batch without gradients (cheap: the batch size barely changes the cost of a rollout),
+    and the cheapest ``J`` per state is kept. A global, if coarse, guess for swing-ups,
+    where L-BFGS from zero control stalls in the hanging basin.
+    """
+    if segments < 1:
+        raise ValueError(f"'bang-search-<segments>' needs segments >= 1; received {segments}.")
+    low, high = _box(problem)
+    centre, half = 0.5 * (low + high), 0.5 * (high - low)
+    b, n_steps, m = q0.shape[0], problem.num_steps, problem.control_dim
+    k = BANG_SEARCH_SAMPLES
+    signs = torch.as_tensor(rng.choice([-1.0, 1.0], size=(b * k, segments, m)))
+    piece = torch.div(torch.arange(n_steps) * segments, n_steps, rounding_mode="floor")
+    u = centre + 0.9 * half * signs[:, piece]  # [B·K, N, m]
+    u = u.reshape(b, k, n_steps, m)
+    best = []
+    chunk = max(1, 16384 // k)  # states per rollout: bounds the memory of the stored states
+    with torch.no_grad():
+        for i in range(0, b, chunk):
+            q = q0[i : i + chunk].repeat_interleave(k, 0)
+            cost = rollout(problem, q, controls=u[i : i + chunk].reshape(-1, n_steps, m))
+            best.append(cost.total_cost.reshape(-1, k).argmin(1))
+    return u[torch.arange(b), torch.cat(best)].clone()
 
 
 def grid_dp_controls(

@@ -18,7 +18,9 @@ from pmp_agents.baselines.__main__ import build_parser, main
 from pmp_agents.envs import ENV_IDS, VARIANT_IDS, get_problem
 from pmp_agents.evaluation import rollout_model
 
-ALL_IDS = [*ENV_IDS, *VARIANT_IDS]
+#: the ids with tuned entries: the paper's envs and their variants (the issue-12 ids are untuned)
+PAPER_IDS = ("Pendulum-cont", "CartPole-cont", "MountainCar-cont", "LQR-uneven")
+ALL_IDS = [*PAPER_IDS, *(v for v, (base, _) in VARIANT_IDS.items() if base in PAPER_IDS)]
 TINY_PPO = {"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 2}
 TINY_SAC = {"learning_starts": 50, "batch_size": 32}
 TINY_NEURALPMP = dict(
@@ -69,7 +71,7 @@ def test_yaml_has_an_entry_per_id_read_by_the_zoo(algo, tmp_path):
 
 def test_time_variants_share_the_settings(tmp_path):
     for algo in ("ppo", "sac"):
-        for base in ENV_IDS:
+        for base in PAPER_IDS:
             assert _zoo_entry(algo, base, tmp_path) == _zoo_entry(algo, f"{base}-time", tmp_path)
 
 
