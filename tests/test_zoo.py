@@ -15,7 +15,7 @@ from rl_zoo3.utils import ALGOS
 
 from pmp_agents.baselines import conf_file, load_sb3, train_sb3, zoo_env_id
 from pmp_agents.baselines.__main__ import build_parser, main
-from pmp_agents.envs import ENV_IDS, VARIANT_IDS, get_problem
+from pmp_agents.envs import VARIANT_IDS, get_problem
 from pmp_agents.evaluation import rollout_model
 
 #: the ids with tuned entries: the paper's envs and their variants (the issue-12 ids are untuned)
@@ -88,7 +88,7 @@ def test_zoo_env_id_picks_the_registered_variant():
         "MountainCar-cont",
         {"horizon": 200},
     )
-    with pytest.raises(ValueError, match="LQR-uneven or a variant Pendulum-cont-time"):
+    with pytest.raises(ValueError, match="LQR-uneven, .* or a variant Pendulum-cont-time"):
         zoo_env_id("MountainCar-cont@T200")
 
 

@@ -245,9 +245,9 @@ def _neuralpmp_runner(preset: str, phase1_key: str, full_key: str) -> FamilyRunn
 
     Budgets: with ``budget=None`` phase 1 runs the preset's iteration counts; otherwise it
     spends ``budget`` counted ``f`` evaluations. Phase 2 trains on the model's own flows,
-    evaluates no ``f`` and runs its ``backward_iterations``. Each row's ``f_evals`` is ``model.num_timesteps``
-    when it is evaluated (the model's counted total). One curve callback runs through both
-    phases.
+    evaluates no ``f`` and runs its ``backward_iterations``. Each row's ``f_evals`` is
+    ``model.num_timesteps`` when it is evaluated (the model's counted total). One curve
+    callback runs through both phases.
     """
 
     def run(ctx: RunContext, keys: list[str]) -> list[RowOutcome]:
