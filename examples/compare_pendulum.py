@@ -58,7 +58,10 @@ def run(argv: list[str] | None = None):
         n_test=args.n_test,
         quick=args.quick,
         out=args.out,
-        save_models=False,
+        save_models=True,  # under <out>/models: NeuralPMP.load / PPO.load them
+        # each learner at its own tuned budget (the full benchmark adds a matched one)
+        matched_budget=None,
+        verbose=True,  # one line per row as it starts and ends
     )
     results = run_benchmark(
         config,
@@ -79,8 +82,8 @@ def run(argv: list[str] | None = None):
         print("\nLearned flow (the paper's metric) vs true dynamics, Hamiltonian rows:\n")
         print(flow)
     print(
-        f"\nAll outputs (results.md, results.json, Pendulum-cont.png, TensorBoard) in "
-        f"{args.out}/ ({results.total_wall_time_s:.0f} s)."
+        f"\nAll outputs (results.md, results.json, Pendulum-cont.png, TensorBoard, the trained "
+        f"models in models/) in {args.out}/ ({results.total_wall_time_s:.0f} s)."
     )
     return results
 
