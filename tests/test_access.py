@@ -9,21 +9,10 @@ import torch
 from pmp_agents import DiscretePMP, NeuralPMP
 from pmp_agents.envs import ControlEnv, PendulumProblem
 from pmp_agents.envs.access import SystemAccess, evaluations_per_step
+from tests.test_neural_pmp import TINY as TINY_TRAINING
 
-#: a tiny NeuralPMP: every code path, a few iterations
-TINY = dict(
-    seed=0,
-    forward_iterations=4,
-    backward_iterations=2,
-    warmup_iterations=1,
-    search_interval=10,
-    n_train_states=32,
-    batch_size=4,
-    local_samples=4,
-    n_validation_states=4,
-    eval_interval=2,
-    gradient_steps=1,
-)
+#: the tiny NeuralPMP of the training tests, with a single cost search
+TINY = dict(TINY_TRAINING, search_interval=10, n_train_states=32, batch_size=4, local_samples=4)
 
 
 class RecordingPendulum(PendulumProblem):

@@ -17,24 +17,14 @@ from pmp_agents.baselines import conf_file, load_sb3, train_sb3, zoo_env_id
 from pmp_agents.baselines.__main__ import build_parser, main
 from pmp_agents.envs import VARIANT_IDS, get_problem
 from pmp_agents.evaluation import rollout_model
+from tests.test_neural_pmp import TINY
 
 #: the ids with tuned entries: the paper's envs and their variants (the issue-12 ids are untuned)
 PAPER_IDS = ("Pendulum-cont", "CartPole-cont", "MountainCar-cont", "LQR-uneven")
 ALL_IDS = [*PAPER_IDS, *(v for v, (base, _) in VARIANT_IDS.items() if base in PAPER_IDS)]
 TINY_PPO = {"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 2}
 TINY_SAC = {"learning_starts": 50, "batch_size": 32}
-TINY_NEURALPMP = dict(
-    forward_iterations=6,
-    backward_iterations=3,
-    warmup_iterations=2,
-    search_interval=3,
-    n_train_states=64,
-    batch_size=8,
-    local_samples=8,
-    n_validation_states=4,
-    eval_interval=3,
-    gradient_steps=1,
-)
+TINY_NEURALPMP = {k: v for k, v in TINY.items() if k != "seed"}
 
 
 @pytest.fixture(autouse=True)
