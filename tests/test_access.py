@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from pmp_agents import DiscretePMP, NeuralPMP
-from pmp_agents.envs import ControlEnv, PendulumProblem
+from pmp_agents.envs import CartPoleProblem, ControlEnv, PendulumProblem
 from pmp_agents.envs.access import SystemAccess, evaluations_per_step
 from tests.test_neural_pmp import TINY as TINY_TRAINING
 
@@ -15,9 +15,8 @@ from tests.test_neural_pmp import TINY as TINY_TRAINING
 TINY = dict(TINY_TRAINING, search_interval=10, n_train_states=32, batch_size=4, local_samples=4)
 
 
-class RecordingPendulum(PendulumProblem):
-    """Pendulum that records every row through ``f`` and refuses what the access layer
-    must never call."""
+class _Recording:
+    """Records every row through ``f`` and refuses what the access layer must never call."""
 
     def __init__(self, **kw):
         super().__init__(**kw)
@@ -44,6 +43,14 @@ class RecordingPendulum(PendulumProblem):
 
     def hamiltonian(self, q, p, u):
         self._refuse("hamiltonian")
+
+
+class RecordingPendulum(_Recording, PendulumProblem):
+    pass
+
+
+class RecordingCartPole(_Recording, CartPoleProblem):  # l = ½u²: no q in the running cost
+    pass
 
 
 def test_counts_of_each_kind():
@@ -89,11 +96,16 @@ def test_levels_and_splits():
 
 
 @pytest.mark.parametrize(
-    "preset, extra",
-    [("ours", {}), ("paper", {}), ("ours", {"access": "jacobians", "gradient_matching": 1.0})],
+    "preset, extra, problem",
+    [
+        ("ours", {}, RecordingPendulum),
+        ("paper", {}, RecordingPendulum),
+        ("ours", {"access": "jacobians", "gradient_matching": 1.0}, RecordingPendulum),
+        ("ours", {"access": "jacobians", "gradient_matching": 1.0}, RecordingCartPole),
+    ],
 )
-def test_model_counts_equal_what_the_true_system_saw(preset, extra):
-    pb = RecordingPendulum()
+def test_model_counts_equal_what_the_true_system_saw(preset, extra, problem):
+    pb = problem()
     kw = dict(TINY, warmup_iterations=0) if preset == "paper" else dict(TINY)
     model = NeuralPMP(ControlEnv(pb), preset=preset, **kw, **extra)
     pb.rows = pb.rows_with_graph = 0

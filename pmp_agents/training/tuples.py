@@ -86,8 +86,12 @@ class TupleData:
         with torch.enable_grad():
             qq = q.clone().requires_grad_(self.cfg.gradient_matching > 0)
             l_val = self.access.running_cost(qq, u)
-            if self.cfg.gradient_matching > 0:
-                (l_q,) = torch.autograd.grad(l_val.sum(), qq)
+            if self.cfg.gradient_matching > 0:  # l may not depend on q (CartPole: ½u²)
+                l_q = (
+                    torch.autograd.grad(l_val.sum(), qq)[0]
+                    if l_val.requires_grad
+                    else torch.zeros_like(q)
+                )
         cols.update(u=u, f=f, l=l_val.detach(), h=(p * f).sum(-1) + l_val.detach())
         if self.cfg.gradient_matching > 0:
             _, f_q, _ = self.access.jacobians(q, u)
