@@ -69,6 +69,12 @@ def run_row(env_id: str, kwargs: dict, q0: torch.Tensor, seed: int) -> dict:
     }
 
 
+def _gap(j: float, oracle: float) -> str:
+    """``+x.xx %`` near the oracle, ``×r`` (a multiple of J*) far from it."""
+    ratio = j / oracle
+    return f"{100 * (ratio - 1):+.2f} %" if ratio < 10 else f"×{ratio:.3g}"
+
+
 def markdown(results: dict) -> str:
     lines = []
     for env_id, rows in results["envs"].items():
@@ -83,8 +89,8 @@ def markdown(results: dict) -> str:
                 js = [r["J"][m] for r in runs]
                 mark = "**" if m == runs[0]["default_mode"] else ""
                 cells.append(
-                    f"{mark}{np.mean(js):.5g}{mark} ({100 * (np.mean(js) / oracle - 1):+.2f} %;"
-                    f" worst {100 * (max(js) / oracle - 1):+.2f} %)"
+                    f"{mark}{np.mean(js):.5g}{mark} ({_gap(np.mean(js), oracle)}; worst "
+                    f"{_gap(max(js), oracle)})"
                 )
             cells.append(f"{np.mean([r['counts']['total'] for r in runs]):,.0f}")
             cells.append(f"{np.mean([r['train_s'] for r in runs]):.0f}")
