@@ -116,7 +116,11 @@ class NeuralPMP(BaseAlgorithm):
     the model's own flows and evaluates no ``f``: it adds no timesteps and runs
     ``backward_iterations`` iterations. ``learn(None)`` runs the preset's iteration counts.
     ``learn`` and ``predict`` run with one torch thread (restored afterwards): the nets are
-    tiny, and threads contending with another process were many times slower.
+    tiny, and threads contending with another process were many times slower. Measured
+    (``python -m pmp_agents.benchmark.neural_pmp_speed``, Pendulum-cont, default ``learn()``,
+    2-core machine, torch's default 2 threads outside): 36.3 s idle and 37.4 s beside a
+    CPU-bound process; the same with torch's 2 threads inside, 32.7 s idle but 294 s busy;
+    one thread set by hand, 34.7 s / 32.3 s.
 
     **Departures from the paper's text** (SPEC §3): the terminal term is the PMP condition
     ``‖p_T − ∇g(q_T)‖²``; ``f̂ = f(q, û)``; ``p0* = ∇g(q0)``; by default β1 trains ``h_θ``
