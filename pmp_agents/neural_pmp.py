@@ -452,7 +452,9 @@ class NeuralPMP(BaseAlgorithm):
     def _forward_estimate(self, iterations: int) -> int:
         first = self._iterations["forward"] == 0
         fixed = (
-            scale_cost(self._access, self._pool.shape[0]) if first and self.config.normalize else 0
+            scale_cost(self._access, self._pool.shape[0], self.config.batch_size)
+            if first and self.config.normalize
+            else 0
         )
         evals = iterations // self.config.eval_interval + 1
         per_iter = self._forward_trainer().iteration_cost()
@@ -521,7 +523,8 @@ class NeuralPMP(BaseAlgorithm):
         keep_going = True
         if self._iterations["forward"] == 0 and cfg.normalize:
             before = self._counts.total
-            fit_scales(self._access, self._pool, pol, torch.Generator().manual_seed(self.seed or 0))
+            gen = torch.Generator().manual_seed(self.seed or 0)
+            fit_scales(self._access, self._pool, pol, gen, cfg.batch_size)
             keep_going = advance_timesteps(self, callback, self._counts.total - before)
         reserve, per_iter = self._evaluation_cost(), trainer.iteration_cost()
         done, evaluated_last = 0, False

@@ -238,7 +238,7 @@ def test_cli_writes_all_outputs_and_regenerates(tmp_path, standins, capsys):
     text = docs.read_text()
     assert "Why the two metrics differ" in text and "benchmarks/Pendulum-cont.png" in text
     res = load_results(out / "results.json")
-    assert res.config.quick and res.config.n_test == 30 and res.config.budget == 4000
+    assert res.config.quick and res.config.n_test == 30 and res.config.budget == 12_000
     assert res.config.seeds == [0] and res.config.engine == "inline"
     assert res.command[-3:] == ["--quiet", "--engine", "inline"]
     # regenerating from the JSON rewrites the same tables without running anything

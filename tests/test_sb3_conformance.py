@@ -53,7 +53,7 @@ def _largest_chunk(model) -> int:
     """Timesteps of one iteration: SB3 stops at iteration ends (PPO: whole rollouts, so it
     may run past the budget by up to one; ours stay within it)."""
     if isinstance(model, NeuralPMP):
-        return scale_cost(model._access, model.config.n_train_states)
+        return scale_cost(model._access, model.config.n_train_states, model.config.batch_size)
     if isinstance(model, DiscretePMP):
         return model.timesteps_per_iteration + model._evaluation_cost()
     return model.n_steps * N_ENVS

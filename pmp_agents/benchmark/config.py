@@ -283,9 +283,10 @@ class BenchmarkConfig:
 #: the ``--quick`` smoke settings (each applies only where the user gave no value)
 QUICK_SETTINGS: dict[str, Any] = {
     "n_test": 200,
-    "budget": 4000,
-    "matched_budget": 2000,
-    "curve_budgets": lambda: [500, 1000, 2000, 4000],
+    # NeuralPMP's smallest budget is its scale fitting plus one validation (~6-12k f evals)
+    "budget": 12_000,
+    "matched_budget": 6000,
+    "curve_budgets": lambda: [1500, 3000, 6000, 12_000],
     "n_curve": 50,
     "seeds": lambda: [0],
     "oracle_restarts": 1,

@@ -218,9 +218,20 @@ def _neuralpmp_cls():
     return NeuralPMP
 
 
+#: ``--quick``: small NeuralPMP nets' schedules (a smoke run, not a result)
+QUICK_NEURALPMP = dict(
+    n_train_states=64, batch_size=8, local_samples=8, n_validation_states=4, eval_interval=5,
+    search_interval=50, warmup_iterations=2, backward_iterations=5,
+)  # fmt: skip
+
+
 def _model_kwargs(ctx: RunContext, preset: str) -> dict[str, Any]:
-    """``--neuralpmp-params`` apply to the ``ours`` preset (trained and random rows)."""
-    return dict(ctx.config.neuralpmp_params or {}) if preset == "ours" else {}
+    """``--neuralpmp-params`` apply to the ``ours`` preset (trained and random rows);
+    ``--quick`` shrinks the schedules of both presets."""
+    quick = dict(QUICK_NEURALPMP) if ctx.config.quick else {}
+    if preset != "ours":
+        return {k: v for k, v in quick.items() if k != "warmup_iterations"}
+    return {**quick, **dict(ctx.config.neuralpmp_params or {})}
 
 
 def _random_hamiltonian_runner(preset: str) -> FamilyRunner:

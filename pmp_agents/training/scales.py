@@ -19,9 +19,9 @@ _ROLLOUT_STATES = 16
 _PROBE_STATES = 256
 
 
-def scale_cost(access: SystemAccess, pool_size: int) -> int:
+def scale_cost(access: SystemAccess, pool_size: int, batch_size: int = _ROLLOUT_STATES) -> int:
     """Counted evaluations of :func:`fit_scales` (an upper bound)."""
-    states = min(_ROLLOUT_STATES, pool_size)
+    states = min(_ROLLOUT_STATES, pool_size, batch_size)
     rollouts = len(_CONTROLS) * states * access.num_steps * access.evaluations_per_step
     probes = min(_PROBE_STATES, len(_CONTROLS) * states * (access.num_steps + 1))
     return rollouts + probes * (access.control_dim + 1)
@@ -32,16 +32,23 @@ def _floor(x: torch.Tensor, rel: float = 1e-3, eps: float = 1e-12) -> torch.Tens
     return x.clamp_min(rel * float(x.max()) + eps)
 
 
-def fit_scales(access: SystemAccess, pool: torch.Tensor, policy, generator: torch.Generator):
+def fit_scales(
+    access: SystemAccess,
+    pool: torch.Tensor,
+    policy,
+    generator: torch.Generator,
+    batch_size: int = _ROLLOUT_STATES,
+):
     """Set the fixed input/output scales of every net of ``policy`` from counted data.
 
     :param access: the counted view of the true system.
     :param pool: train states ``[P, n]``.
     :param policy: the :class:`~pmp_agents.policies.HamiltonianPolicy`.
     :param generator: draws the states (reproducible with the model's seed).
+    :param batch_size: the model's batch size: at most that many (and 16) rollout states.
     """
     n = access.state_dim
-    pick = torch.randperm(pool.shape[0], generator=generator)[:_ROLLOUT_STATES]
+    pick = torch.randperm(pool.shape[0], generator=generator)[: min(_ROLLOUT_STATES, batch_size)]
     starts = pool[pick]
     lo, hi = access.control_bounds(starts)
     states, costs = [], []

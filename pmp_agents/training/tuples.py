@@ -30,6 +30,13 @@ def _floor(x: torch.Tensor) -> torch.Tensor:
     return x.clamp_min(1e-3 * float(x.max()) + 1e-12)
 
 
+def _spread(x: torch.Tensor) -> torch.Tensor:
+    """Per-column std of ``x [R, k]`` (ones while fewer than 2 rows: no NaN scale)."""
+    if x.shape[0] < 2:
+        return torch.ones(x.shape[1:], dtype=x.dtype)
+    return _floor(x.std(0))
+
+
 class TupleData:
     """The replay and local memories of phase 1 and the losses of ``h_θ`` on them.
 
@@ -122,12 +129,12 @@ class TupleData:
             return {"h": one, "f": one, "hq": one, "l": one, "fu": one}
         mem = self.memory
         out = {
-            "h": mem.column("h").std().clamp_min(1e-8),
-            "f": _floor(mem.column("f").std(0)),
-            "l": mem.column("l").std().clamp_min(1e-8),
+            "h": _spread(mem.column("h"))[0].clamp_min(1e-8),
+            "f": _spread(mem.column("f")),
+            "l": _spread(mem.column("l"))[0].clamp_min(1e-8),
         }
         if self.cfg.gradient_matching > 0:
-            out["hq"] = _floor(mem.column("hq").std(0))
+            out["hq"] = _spread(mem.column("hq"))
         return out
 
     def _tuple_fit(self, net, b: dict[str, torch.Tensor], s_f, s_l) -> torch.Tensor:
@@ -143,8 +150,8 @@ class TupleData:
         """Tuple fit on the local memory, normalised by its own spread."""
         mem = self.local
         anchor = mem.column("anchor")[:, 0] > 0.5
-        s_f = _floor(mem.column("f")[anchor].std(0))
-        s_l = mem.column("l").std().clamp_min(1e-8)
+        s_f = _spread(mem.column("f")[anchor])
+        s_l = _spread(mem.column("l"))[0].clamp_min(1e-8)
         return self._tuple_fit(net, mem.sample(self.cfg.hamiltonian_batch_size), s_f, s_l)
 
     def hamiltonian_loss(self, net) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
