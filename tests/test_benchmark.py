@@ -329,7 +329,11 @@ def test_cli_neuralpmp_params_file(tmp_path, standins):
         "learning_rate": 0.01, "batch_size": 64,
     }  # fmt: skip
     kwargs = dict(FakeHamiltonianModel.constructed)
-    assert kwargs["ours"] == {"learning_rate": 0.01, "batch_size": 64} and kwargs["paper"] == {}
+    # --quick shrinks both presets' schedules; the YAML's values win for the ours rows only
+    from pmp_agents.benchmark.learners import QUICK_NEURALPMP
+
+    assert kwargs["ours"] == {**QUICK_NEURALPMP, "learning_rate": 0.01, "batch_size": 64}
+    assert "learning_rate" not in kwargs["paper"] and kwargs["paper"]["batch_size"] == 8
     with pytest.raises(FileNotFoundError, match="pmp_agents.tune"):
         main([*argv[:-1], str(tmp_path / "missing.yaml")])
 
