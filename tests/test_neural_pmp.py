@@ -197,3 +197,25 @@ def test_default_training_reaches_the_oracle_with_a_small_budget(env_id):
     gap, counts = _gap_on_validation_states(env_id, seed=0)
     assert counts["jacobians"] == 0 and counts["total"] < 200_000, counts
     assert gap < 0.03, gap
+
+
+#: a recorded short run of this version (torch 2.13.0, CPU): refactors must keep it
+RECORDED = {
+    "ours": (-3.0543119644259327, 556.8808531975661, 6048, [-0.40083384514, -0.42056855559]),
+    "paper": (-16.803199572455306, 613.6872272978458, 4304, [-0.01600826532, -0.01650056988]),
+}
+
+
+@pytest.mark.parametrize("preset", ["ours", "paper"])
+def test_same_numbers_as_the_recorded_short_run(preset):
+    """Behaviour is unchanged by a refactor: the same seed gives the recorded weights, counts
+    and controls (re-record only for a deliberate change of the method, and say so)."""
+    model = NeuralPMP("Pendulum-cont", preset=preset, **(TINY if preset == "ours" else TINY_PAPER))
+    model.learn()
+    w = _weights(model)
+    actions, _ = model.predict(np.array([[0.01, -0.02], [0.03, 0.0]], np.float32))
+    w_sum, w_abs, steps, expected = RECORDED[preset]
+    assert model.num_timesteps == steps
+    assert float(w.sum()) == pytest.approx(w_sum, rel=1e-9, abs=1e-9)
+    assert float(w.abs().sum()) == pytest.approx(w_abs, rel=1e-9)
+    np.testing.assert_allclose(actions.ravel(), expected, rtol=1e-6, atol=1e-7)
