@@ -104,15 +104,15 @@ def _time_grid(problem: ControlProblem) -> np.ndarray:
     return grid
 
 
-def euler_rollout(problem: ControlProblem, q0: th.Tensor, controls: th.Tensor) -> EulerTrajectory:
-    """Explicit Euler rollout ``q_{k+1} = q_k + Δ_{k+1} f(q_k, u_k)`` on ``problem.time_grid``.
+def euler_rollout(system: ControlProblem, q0: th.Tensor, controls: th.Tensor) -> EulerTrajectory:
+    """Explicit Euler rollout ``q_{k+1} = q_k + Δ_{k+1} f(q_k, u_k)`` on ``system.time_grid``.
 
     This is the model of DiscretePMP whatever the problem's own integrator (for
     ``LQR-uneven`` it *is* the env's integrator; for RK4 problems it is a one-step Euler
     discretisation of the same ``f`` and ``l``).
 
-    :param problem: any control problem (``dynamics``, ``running_cost``, ``terminal_cost``,
-        ``time_grid``).
+    :param system: any control problem (``dynamics``, ``running_cost``, ``terminal_cost``,
+        ``time_grid``); inside ``learn`` the counted view of the true one.
     :param q0: initial states ``[B, n]``. The rollout starts from its own leaf copy
         (``q0.detach().requires_grad_()``), so the adjoint sees only the partial derivatives of
         each step; gradients do not flow back into the caller's ``q0``.
@@ -120,8 +120,8 @@ def euler_rollout(problem: ControlProblem, q0: th.Tensor, controls: th.Tensor) -
         (open-loop plans only). Gradients flow into it (a leaf copy is made if it has none).
     :return: :class:`EulerTrajectory` with the autograd graph.
     """
-    grid = _time_grid(problem)
-    n_steps, n, m = len(grid) - 1, problem.state_dim, problem.control_dim
+    grid = _time_grid(system)
+    n_steps, n, m = len(grid) - 1, system.state_dim, system.control_dim
     if not isinstance(q0, th.Tensor) or q0.ndim != 2 or q0.shape[1] != n:
         shape = tuple(q0.shape) if isinstance(q0, th.Tensor) else type(q0).__name__
         raise ValueError(f"q0 must be a tensor [B, {n}]; received {shape}.")
@@ -139,8 +139,8 @@ def euler_rollout(problem: ControlProblem, q0: th.Tensor, controls: th.Tensor) -
     qs, us, fs, ls = [q], [], [], []
     for k in range(n_steps):
         u = controls[:, k]
-        f = problem.dynamics(q, u)
-        l = problem.running_cost(q, u)
+        f = system.dynamics(q, u)
+        l = system.running_cost(q, u)
         q = q + durations[k] * f
         qs.append(q)
         us.append(u)
@@ -148,7 +148,7 @@ def euler_rollout(problem: ControlProblem, q0: th.Tensor, controls: th.Tensor) -
         ls.append(l)
     l_all = th.stack(ls, 1)
     step_costs = l_all * durations
-    terminal = problem.terminal_cost(q)
+    terminal = system.terminal_cost(q)
     return EulerTrajectory(
         states=th.stack(qs, 1),
         controls=controls,
