@@ -369,3 +369,15 @@ def test_resume_keeps_finished_trials_of_the_same_settings(tmp_path, standins):
     other = run_benchmark(_config(tmp_path, models, resume=True, n_test=30), write=False)
     assert other.machine["engine"]["resumed_trials"] == 0
     assert other.envs[0].rows[0].true_dynamics["total_cost"].n == 30
+
+
+def test_row_progress_lines_with_an_eta():
+    from stable_baselines3 import PPO
+
+    from pmp_agents.benchmark.learners import RowProgress
+
+    lines: list[str] = []
+    model = PPO("MlpPolicy", "Pendulum-cont", n_steps=64, batch_size=64, n_epochs=1, seed=0)
+    model.learn(640, callback=RowProgress(lines.append, "ppo"))
+    assert 9 <= len(lines) <= 11 and all("ETA" in line for line in lines), lines
+    assert lines[-1].startswith("ppo: 100% of 640 timesteps")

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from pmp_agents.benchmark.config import MODELS
 from pmp_agents.benchmark.curves import CurveCallback, rollout_J
@@ -103,7 +104,7 @@ def _sb3_runner(algo: str, observe_time: bool) -> FamilyRunner:
         )
         if overrides:
             kwargs["overrides"] = overrides
-        model = train_sb3(algo, ctx.spec.env_id, callback=cb, **kwargs)
+        model = train_sb3(algo, ctx.spec.env_id, callback=_with_progress(ctx, key, cb), **kwargs)
         cb.check()
         train_time = time.perf_counter() - t0 - cb.eval_time_s
         t1 = time.perf_counter()
@@ -225,6 +226,42 @@ QUICK_NEURALPMP = dict(
 )  # fmt: skip
 
 
+class RowProgress(BaseCallback):
+    """One progress line per tenth of a learner's budget, with an ETA (a line, not a bar:
+    it reads well from Ray's worker logs).
+
+    :param log: ``log(message)``, e.g. :meth:`RunContext.log`.
+    :param key: the row's name.
+    """
+
+    def __init__(self, log, key: str) -> None:
+        super().__init__()
+        self.log, self.key = log, key
+        self._next, self._t0, self._total, self._start = 0.1, 0.0, 0, 0
+
+    def _on_training_start(self) -> None:
+        self._t0, self._start = time.perf_counter(), self.num_timesteps
+        self._total = max(int(self.locals.get("total_timesteps", 0)) - self._start, 1)
+        self._next = 0.1
+
+    def _on_step(self) -> bool:
+        done = (self.num_timesteps - self._start) / self._total
+        if done >= self._next:
+            elapsed = time.perf_counter() - self._t0
+            eta = elapsed * (1 - done) / max(done, 1e-9)
+            self.log(
+                f"{self.key}: {min(done, 1):.0%} of {self._total:,} timesteps, "
+                f"{elapsed:.0f} s elapsed, ETA {eta:.0f} s"
+            )
+            self._next = math.floor(done * 10 + 1) / 10
+        return True
+
+
+def _with_progress(ctx: RunContext, key: str, cb: CurveCallback):
+    """The curve callback, plus :class:`RowProgress` when the run is verbose."""
+    return CallbackList([cb, RowProgress(ctx.log, key)]) if ctx.config.verbose else cb
+
+
 def _model_kwargs(ctx: RunContext, preset: str) -> dict[str, Any]:
     """``--neuralpmp-params`` apply to the ``ours`` preset (trained and random rows);
     ``--quick`` shrinks the schedules of both presets."""
@@ -286,7 +323,7 @@ def _neuralpmp_runner(preset: str, phase1_key: str, full_key: str) -> FamilyRunn
             total_timesteps=budget,
             phase="forward",
             tb_log_name=f"{phase1_key}__seed{ctx.seed}",
-            callback=cb,
+            callback=_with_progress(ctx, phase1_key, cb),
         )
         _attach(cb, model)
         t_phase1 = time.perf_counter() - t0 - cb.eval_time_s
