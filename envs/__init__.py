@@ -14,6 +14,7 @@ from typing import Any
 import gymnasium as gym
 
 from .acrobot import AcrobotProblem
+from .double_integrator import DoubleIntegratorProblem
 from .core import ControlEnv, ControlProblem, resolve_problem
 from .lqr import LQRUnevenProblem, RiccatiSolution, solve_riccati
 from .lqr_n import (
@@ -34,6 +35,7 @@ from .substeps import measure_substeps
 from .swingup import CartPoleSwingUpProblem
 
 __all__ = [
+    "DoubleIntegratorProblem",
     "ENV_IDS",
     "AcrobotProblem",
     "CartPoleProblem",
@@ -82,6 +84,7 @@ ENV_IDS: dict[str, type[ControlProblem]] = {
     "LQR-n16": LQRn16Problem,
     "LQR-n32": LQRn32Problem,
     "LQR-n64": LQRn64Problem,
+    "DoubleIntegrator-cont": DoubleIntegratorProblem,
 }
 
 

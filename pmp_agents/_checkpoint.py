@@ -11,7 +11,7 @@ from typing import Any
 __all__ = ["FORMAT_KEY", "FORMAT_VERSION", "check_compatible", "problem_spec", "validate_zip"]
 
 FORMAT_KEY = "neural_pmp_format"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 
 def problem_spec(problem: Any) -> dict[str, Any]:
@@ -76,9 +76,11 @@ def validate_zip(path: Any) -> dict[str, Any]:
         )
     if data[FORMAT_KEY] != FORMAT_VERSION:
         raise ValueError(
-            f"{where!s} was saved by pmp-agents 0.1 (NeuralPMP format {data[FORMAT_KEY]}); this "
-            f"version reads format {FORMAT_VERSION}. Format 1 models acted with the true f_u "
-            "and had other nets (time-conditioned adjoint, no learned input gain), so they cannot "
-            "be converted. To fix, retrain with this version (or load it with pmp-agents 0.1)."
+            f"{where!s} was saved in NeuralPMP format {data[FORMAT_KEY]}; this version reads "
+            f"format {FORMAT_VERSION}. Format 1 (pmp-agents 0.1) acted with the true f_u and had "
+            "other nets (time-conditioned adjoint, no learned input gain); format 2 lacks the "
+            "data-fitted control span that format 3 trains and acts with. They cannot be "
+            "converted. To fix, retrain with this version (or load it with the version that "
+            "saved it)."
         )
     return data

@@ -174,6 +174,10 @@ class HamiltonianPolicy(BasePolicy):
         self.register_buffer("control_weights", torch.as_tensor(control_weights).double())
         self.register_buffer("control_low", torch.as_tensor(low).double())
         self.register_buffer("control_high", torch.as_tensor(high).double())
+        # half-width of the controls that can matter (set from data by fit_scales)
+        self.register_buffer(
+            "control_span", 0.5 * (self.control_high - self.control_low).reshape(-1)
+        )
         self.arch = {
             "hamiltonian_hidden": tuple(hamiltonian_hidden),
             "adjoint_hidden": tuple(adjoint_hidden),

@@ -160,8 +160,10 @@ def test_save_load_predict_identical_and_continue(model, tmp_path):
     assert cont._iterations["forward"] > model._iterations["forward"]
 
 
-def test_load_of_a_format_1_file_fails_with_a_clear_message(model, tmp_path):
-    """Zips of pmp-agents 0.1 (format 1: true-f_u acting, other nets) are refused clearly."""
+@pytest.mark.parametrize("version", [1, 2])
+def test_load_of_an_older_format_fails_with_a_clear_message(model, tmp_path, version):
+    """Zips of format 1 (pmp-agents 0.1: true-f_u acting, other nets) and format 2 (no
+    control span) are refused with what was found, what is read and how to fix it."""
     path = tmp_path / "new.zip"
     model.save(path)
     old = tmp_path / "old.zip"
@@ -170,10 +172,10 @@ def test_load_of_a_format_1_file_fails_with_a_clear_message(model, tmp_path):
             raw = src.read(item.filename)
             if item.filename == "data":
                 data = json.loads(raw)
-                data["neural_pmp_format"] = 1
+                data["neural_pmp_format"] = version
                 raw = json.dumps(data).encode()
             dst.writestr(item, raw)
-    with pytest.raises(ValueError, match="saved by pmp-agents 0.1 .*retrain"):
+    with pytest.raises(ValueError, match=f"format {version}; this version reads format 3.*retrain"):
         NeuralPMP.load(old)
 
 

@@ -11,9 +11,10 @@ import torch
 
 from pmp_agents.envs.access import SystemAccess
 
-__all__ = ["fit_scales", "scale_cost"]
+__all__ = ["control_span", "fit_scales", "scale_cost"]
 
-#: constant controls of the scale rollouts, as fractions of the box's upper / lower bound
+#: constant controls of the scale rollouts: the box point of least control cost ``c``, then
+#: ``c ± span`` (:func:`control_span`)
 _CONTROLS = (0.0, 1.0, -1.0)
 _ROLLOUT_STATES = 16
 _PROBE_STATES = 256
@@ -30,6 +31,38 @@ def scale_cost(access: SystemAccess, pool_size: int, batch_size: int = _ROLLOUT_
 def _floor(x: torch.Tensor, rel: float = 1e-3, eps: float = 1e-12) -> torch.Tensor:
     """``x`` with components below ``rel·max(x)`` raised to it (no division by ~0)."""
     return x.clamp_min(rel * float(x.max()) + eps)
+
+
+def control_span(
+    access: SystemAccess, cost_zero: float, centre: torch.Tensor, starts: torch.Tensor
+) -> torch.Tensor:
+    """Half-width ``[m]`` of the controls that can matter: ``min(half box, √(J₀ / (T·R_i)))``.
+
+    With a running cost ``l = l₀(q) + Σ R_i u_i²`` and ``l₀, g ≥ 0``, the optimal control of a
+    state spends at most its zero-control cost ``J₀`` on control, ``∫ R_i u_i² dt ≤ J₀``, so
+    its RMS over the horizon is at most ``√(J₀ / (T·R_i))``; ``J₀`` is the mean cost of the
+    zero-control scale rollouts. ``R_i`` is the declared ``control_weights`` or, without
+    them, the declared running cost's curvature at the box point ``c`` of least control cost
+    (free), measured at ``starts [B, n]``. A component with no such bound keeps the box.
+
+    :param cost_zero: mean zero-control cost ``J₀`` (≥ 0).
+    :param centre: ``c`` ``[m]``.
+    """
+    lo, hi = (b.reshape(-1) for b in access.control_bounds(centre[None]))
+    half = 0.5 * (hi - lo)
+    if access.control_weights is not None:
+        r = torch.as_tensor(access.control_weights, dtype=half.dtype)
+    else:  # curvature of l in each u_i over half the box, from the declared cost
+        c = centre[None].expand(starts.shape[0], -1)
+        base = access.running_cost(starts, c).detach()
+        r = torch.stack([
+            ((access.running_cost(starts, (c + step).clamp(lo, hi)).detach() - base).mean()
+             / float(half[i]) ** 2)
+            for i, step in enumerate(torch.diag(half))
+        ]).clamp_min(0.0)  # fmt: skip
+    bound = (max(cost_zero, 0.0) / (access.horizon * r.clamp_min(1e-300))).sqrt()
+    span = torch.where(r > 0, torch.minimum(half, bound), half)
+    return span.clamp_min(1e-6 * float(half.max()))
 
 
 def fit_scales(
@@ -51,26 +84,29 @@ def fit_scales(
     pick = torch.randperm(pool.shape[0], generator=generator)[: min(_ROLLOUT_STATES, batch_size)]
     starts = pool[pick]
     lo, hi = access.control_bounds(starts)
-    states, costs = [], []
-    for frac in _CONTROLS:
-        u = (frac * hi if frac >= 0 else -frac * lo).expand(starts.shape[0], -1)
+    centre = torch.zeros_like(lo).clamp(lo, hi)  # the box point of least control cost
+    states, span = [], None
+    for frac in _CONTROLS:  # 0 first: its cost J₀ sets the span of the other two
+        u = centre if frac == 0.0 else (centre + frac * span).clamp(lo, hi)
+        u = u.expand(starts.shape[0], -1)
         ctrl = u[:, None, :].expand(-1, access.num_steps, -1).contiguous()
         res = access.rollout(starts, controls=ctrl)
         states.append(res.states.reshape(-1, n))
         if frac == 0.0:
-            costs.append(res.total_cost)
+            finite = res.total_cost[torch.isfinite(res.total_cost)]
+            cost_zero = float(finite.mean()) if finite.numel() else 1.0
+            span = control_span(access, cost_zero, centre[0], starts)
     qs = torch.cat(states)
     qs = qs[torch.isfinite(qs).all(1)]
     q_shift, q_scale = qs.mean(0), qs.std(0).clamp_min(1e-6)
-    cost_zero = float(torch.cat(costs).mean())
     rms_g = access.terminal_cost_grad(qs).detach().pow(2).mean(0).sqrt()
     sub = qs[torch.randperm(qs.shape[0], generator=generator)[:_PROBE_STATES]]
     f_c, f_u = access.control_jacobian_fd(sub)
     fu = f_u.abs().sum(-1).mean(0)
-    du = float((hi - lo).max()) / 2
-    zero = torch.zeros(sub.shape[0], access.control_dim, dtype=sub.dtype)
+    du = float(span.max())
+    zero = centre[:1].expand(sub.shape[0], -1)
     l0 = access.running_cost(sub, zero).detach()
-    dl = (access.running_cost(sub, hi.expand_as(zero)) - l0).abs().mean()
+    dl = (access.running_cost(sub, (zero + span).clamp(lo[:1], hi[:1])) - l0).abs().mean()
     relevance = torch.where(fu > 1e-12, dl / (fu * du).clamp_min(1e-12), torch.zeros_like(fu))
     # costate = ∂J/∂q: zero-control cost over the state scale, or the control relevance
     p_scale = _floor(torch.maximum(torch.minimum(rms_g, cost_zero / q_scale), relevance))
@@ -89,3 +125,5 @@ def fit_scales(
             net.cost_scale.fill_(float(l0.std().clamp_min(1e-3 * float(l0.abs().mean()) + 1e-8)))
     if policy.input_gain is not None:
         policy.input_gain.set_output_scale(_floor(fu))
+    policy.control_span.copy_(span)
+    return span

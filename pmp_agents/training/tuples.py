@@ -106,16 +106,19 @@ class TupleData:
         return self.memory.push(**cols)
 
     def push_local(self, q: torch.Tensor) -> int:
-        """Query ``f`` at states ``q [B, n]`` with a uniform random control and at the box
-        centre (2 evaluations per state); return the number of tuples stored."""
+        """Query ``f`` at states ``q [B, n]`` with a uniform random control within the
+        policy's ``control_span`` of the box point of least control cost, and at that point
+        (2 evaluations per state); return the number of tuples stored."""
         q = q.detach()
         q = q[self._bounded(q)]
         if q.shape[0] == 0:
             return 0
         lo, hi = self.access.control_bounds(q)
         m = self.access.control_dim
-        u_rand = lo + (hi - lo) * torch.rand(q.shape[0], m, dtype=q.dtype)
-        centre = (0.5 * (lo + hi)).expand(q.shape[0], m)
+        centre = torch.zeros_like(lo).clamp(lo, hi).expand(q.shape[0], m)
+        span = self.policy.control_span.to(q.dtype)
+        u_rand = centre + span * (2.0 * torch.rand(q.shape[0], m, dtype=q.dtype) - 1.0)
+        u_rand = torch.maximum(torch.minimum(u_rand, hi), lo)
         qq, uu = torch.cat([q, q]), torch.cat([u_rand, centre])
         anchor = torch.cat([torch.zeros(q.shape[0]), torch.ones(q.shape[0])]).to(q.dtype)
         f = self.access.dynamics(qq, uu)
