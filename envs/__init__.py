@@ -14,8 +14,8 @@ from typing import Any
 import gymnasium as gym
 
 from .acrobot import AcrobotProblem
-from .double_integrator import DoubleIntegratorProblem
 from .core import ControlEnv, ControlProblem, resolve_problem
+from .double_integrator import DoubleIntegratorProblem
 from .lqr import LQRUnevenProblem, RiccatiSolution, solve_riccati
 from .lqr_n import (
     LQRn2Problem,
@@ -35,13 +35,13 @@ from .substeps import measure_substeps
 from .swingup import CartPoleSwingUpProblem
 
 __all__ = [
-    "DoubleIntegratorProblem",
     "ENV_IDS",
     "AcrobotProblem",
     "CartPoleProblem",
     "CartPoleSwingUpProblem",
     "ControlEnv",
     "ControlProblem",
+    "DoubleIntegratorProblem",
     "LQRNProblem",
     "LQRUnevenProblem",
     "LQRn16Problem",
