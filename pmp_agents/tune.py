@@ -49,11 +49,16 @@ __all__ = [
     "validation_states",
 ]
 
-#: a small default search space over NeuralPMP constructor kwargs
+#: the default search space over NeuralPMP constructor kwargs: the knobs the ablation on
+#: validation states (docs/neural_pmp_ablation.md) found to move the result — the weights of
+#: the tuple fits, the rates of the two nets and how many values of f each iteration buys
 DEFAULT_SPACE: dict[str, Any] = {
+    "dynamics_fit": {"loguniform": [1.0, 1000.0]},
+    "local_dynamics_fit": {"loguniform": [10.0, 10000.0]},
+    "hamiltonian_learning_rate": {"loguniform": [1e-3, 1e-2]},
     "learning_rate": {"loguniform": [1e-4, 3e-3]},
-    "batch_size": {"choice": [32, 64, 128]},
-    "n_train_states": {"choice": [320, 640, 1280]},
+    "nodes_per_flow": {"choice": [1, 2, 4]},
+    "local_samples": {"choice": [16, 32, 64]},
 }
 
 

@@ -53,3 +53,17 @@ def test_ablation_row_and_markdown():
     results = {"oracle": {"Pendulum-cont": 1.0}, "envs": {"Pendulum-cont": {"ours": [row]}}}
     text = neural_pmp_ablation.markdown(results)
     assert "### Pendulum-cont" in text and "ours (values)" in text
+
+
+def test_default_tune_space_names_valid_fields_and_its_corners_validate():
+    """Every knob of the default search space is a NeuralPMP argument, and both corners of
+    each range (and every choice) build a valid model."""
+    from pmp_agents import NeuralPMP
+    from pmp_agents.tune import DEFAULT_SPACE
+
+    for name, spec in DEFAULT_SPACE.items():
+        ((kind, values),) = spec.items()
+        assert kind in ("loguniform", "choice")
+        for value in values:
+            model = NeuralPMP("Pendulum-cont", seed=0, **{name: value})
+            assert getattr(model.config, name, getattr(model, name, None)) == value

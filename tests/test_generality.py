@@ -1,0 +1,99 @@
+"""Problems a new user brings (issue 12): the double integrator with a wide box, and the
+scale-free control span NeuralPMP fits from data instead of the declared box."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import pmp_agents  # noqa: F401  (registers the ids)
+from pmp_agents import NeuralPMP
+from pmp_agents.baselines import solve_oracle
+from pmp_agents.envs import ControlEnv, DoubleIntegratorProblem, PendulumProblem, get_problem
+from pmp_agents.envs.access import SystemAccess
+from pmp_agents.envs.lqr_n import zoh_discretise
+from pmp_agents.evaluation import rollout_model
+from pmp_agents.training.scales import control_span
+
+
+def _zoh_riccati_cost(pb: DoubleIntegratorProblem, q0: torch.Tensor) -> np.ndarray:
+    """Independent optimum: ``l = ½(qᵀQq + uᵀRu)`` with ``Q = 2I, R = 1``, ``g = ½ qᵀSq``
+    with ``S = 2I``, exact ZOH discretisation and the discrete Riccati recursion."""
+    a = np.array([[0.0, 1.0], [0.0, 0.0]])
+    b = np.array([[0.0], [1.0]])
+    _, m_cost, ab = zoh_discretise(a, b, 2 * np.eye(2), np.eye(1), pb.dt)
+    ad, bd = ab[:, :2], ab[:, 2:]
+    mxx, mxu, muu = m_cost[:2, :2], m_cost[:2, 2:], m_cost[2:, 2:]
+    p_mat = 2.0 * np.eye(2)
+    for _ in range(pb.num_steps):
+        g_mat, h_mat = muu + bd.T @ p_mat @ bd, mxu.T + bd.T @ p_mat @ ad
+        p_mat = mxx + ad.T @ p_mat @ ad - h_mat.T @ np.linalg.solve(g_mat, h_mat)
+    x = q0.numpy()
+    return 0.5 * np.einsum("bi,ij,bj->b", x, p_mat, x)
+
+
+def test_double_integrator_oracle_matches_the_riccati_optimum_and_the_box_never_binds():
+    pb = get_problem("DoubleIntegrator-cont")
+    q0 = pb.sample_initial_states(64, "test", np.random.default_rng(0))
+    exact = _zoh_riccati_cost(pb, q0)
+    res = solve_oracle(pb, q0)
+    np.testing.assert_allclose(res.total_cost.numpy(), exact, rtol=1e-5)
+    assert float(res.rollout.controls.abs().max()) < 0.25 * pb.u_max
+
+
+def test_double_integrator_formulas():
+    pb = DoubleIntegratorProblem(u_max=3.0)
+    q = torch.tensor([[0.5, -2.0]], dtype=torch.float64)
+    u = torch.tensor([[7.0]], dtype=torch.float64)  # clipped to 3
+    torch.testing.assert_close(pb.dynamics(q, u), torch.tensor([[-2.0, 3.0]], dtype=q.dtype))
+    torch.testing.assert_close(pb.running_cost(q, u), torch.tensor([0.25 + 4.0 + 4.5]).double())
+    torch.testing.assert_close(pb.terminal_cost(q), torch.tensor([4.25]).double())
+    assert DoubleIntegratorProblem(**pb.config()).u_max == 3.0
+    with pytest.raises(ValueError, match="u_max must be > 0"):
+        DoubleIntegratorProblem(u_max=0)
+
+
+@pytest.mark.parametrize("declare_weights", [True, False])
+def test_control_span_is_what_the_zero_control_cost_can_pay_for(declare_weights):
+    """``span = min(half box, √(J₀/(T·R)))``; without declared weights, ``R`` is measured
+    on the declared running cost."""
+    pb = DoubleIntegratorProblem()  # T = 2, R = 0.5, box ±20
+    if not declare_weights:
+        pb.control_weights = None
+    access = SystemAccess(pb)
+    starts = pb.sample_initial_states(8, "train", np.random.default_rng(0))
+    centre = torch.zeros(1, dtype=torch.float64)
+    span = control_span(access, 4.0, centre, starts)
+    torch.testing.assert_close(span, torch.tensor([2.0], dtype=torch.float64))
+    huge = control_span(access, 1e6, centre, starts)
+    torch.testing.assert_close(huge, torch.tensor([20.0], dtype=torch.float64))
+    assert access.counts.total == 0  # only the declared costs were used
+
+
+def test_span_keeps_the_box_on_the_tuned_envs_and_shrinks_it_on_a_wide_box():
+    """On Pendulum-cont the zero-control cost pays for the whole box (its scales are those
+    of v0.2); on the double integrator the fitted span is a small part of the ±20 box, and
+    the local samples stay inside it."""
+    wide = NeuralPMP(ControlEnv(DoubleIntegratorProblem()), seed=0)
+    wide.learn(20_000, phase="forward")
+    span = float(wide.policy.control_span)
+    assert 1.0 < span < 5.0
+    u = wide._forward_trainer().data.local.column("u")
+    assert u.shape[0] > 0
+    assert float(u.abs().max()) <= span + 1e-12
+    pend = NeuralPMP(ControlEnv(PendulumProblem()), seed=0)
+    pend.learn(20_000, phase="forward")
+    torch.testing.assert_close(pend.policy.control_span, torch.tensor([2.0]).double())
+
+
+@pytest.mark.slow
+def test_defaults_control_the_wide_box_double_integrator():
+    """The default NeuralPMP within 3 % of the optimum on the double integrator (before the
+    span, scales taken from the ±20 box gave +30 %); 128 validation-like states."""
+    pb = DoubleIntegratorProblem()
+    model = NeuralPMP(ControlEnv(pb), seed=1).learn()
+    q0 = pb.sample_initial_states(128, "test", np.random.default_rng(99))
+    j = float(rollout_model(model, pb, q0).total_cost.mean())
+    j_star = float(_zoh_riccati_cost(pb, q0).mean())
+    assert j / j_star - 1 < 0.03, (j, j_star)
