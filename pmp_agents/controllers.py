@@ -11,10 +11,11 @@ SB3's recurrent ``state``.
 Both take ``u*`` at the left end of the interval or (``midpoint=True``) half an interval
 along the learned flow. Interface: ``width`` (state columns after ``k``),
 ``start(q0, k0, deterministic) -> rows [B, width]`` (the plan from ``t_{k0}``) and
-``act(rows, k, q) -> u [B, m]``. Acting uses the learned model and the declared terminal
-cost ``g`` only: never ``f``, ``f_u``, the true ``u*`` or the running cost (SPEC §8); the
-running cost along a learned flow is the model's own, ``l̂ = h − p·∂h/∂p`` (the envelope
-theorem: exact for the true ``h``).
+``act(rows, k, q) -> u [B, m]``. Acting uses the learned model and the declared problem
+only (SPEC §8): never ``f``, ``f_u`` or the true ``u*``. The running cost along a learned
+flow is the model's own, ``l̂ = h − p·∂h/∂p`` (the envelope theorem: exact for the true
+``h``; for the control-affine ``h`` with the declared ``l₀`` it is the declared ``l`` at
+the model's control).
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ With unit scales (the paper preset) this is the plain MLP of the paper.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
@@ -298,6 +298,9 @@ class ControlAffineHamiltonianNet(_Scaled):
         (``a(q) = W (q − q_shift)/s + c + MLP(x)``, likewise ``B``, ``l₀``; ``W``, ``c``
         start at zero, ``s = skip_scale``), so that a local linearisation is learned with
         O(1) weights (option; off by default).
+    :param declared_cost: take ``l₀(q)`` from the problem's declared running cost (the
+        user's own formula, free under SPEC §8) instead of learning it: the net then has
+        no ``l₀`` head and needs :meth:`attach_running_cost` before use.
     """
 
     def __init__(
@@ -310,13 +313,17 @@ class ControlAffineHamiltonianNet(_Scaled):
         control_low: Sequence[float] = (-1.0,),
         control_high: Sequence[float] = (1.0,),
         linear_skip: bool = False,
+        declared_cost: bool = False,
     ) -> None:
         super().__init__(state_dim)
         n, m = state_dim, control_dim
         self.control_dim = m
-        # one MLP of q with three heads: a(q) [n], B(q) [n·m], l₀(q) [1]
-        self.body = mlp(n, hidden, n + n * m + 1, activation)
-        self.skip = nn.Linear(n, n + n * m + 1) if linear_skip else None
+        self.declared_cost = bool(declared_cost)
+        self._declared_l0: Callable[[torch.Tensor], torch.Tensor] | None = None
+        # one MLP of q with heads a(q) [n], B(q) [n·m] and (unless declared) l₀(q) [1]
+        width = n + n * m + (0 if self.declared_cost else 1)
+        self.body = mlp(n, hidden, width, activation)
+        self.skip = nn.Linear(n, width) if linear_skip else None
         if self.skip is not None:
             # starts at zero; its input is scaled by ``skip_scale`` (the algorithm sets it to
             # the spread of the train states, so that the local slopes are O(1) weights)
@@ -334,11 +341,26 @@ class ControlAffineHamiltonianNet(_Scaled):
         self.register_buffer("input_scale", torch.ones(n))
         self.register_buffer("cost_scale", torch.ones(()))
 
-    def _heads(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def attach_running_cost(self, l0: Callable[[torch.Tensor], torch.Tensor]) -> None:
+        """Use the declared ``l₀(q [B, n]) -> [B]`` (twice differentiable in ``q``)."""
+        self._declared_l0 = l0
+
+    def _l0(self, q: torch.Tensor) -> torch.Tensor:
+        if self._declared_l0 is None:
+            raise RuntimeError(
+                "this control-affine Hamiltonian takes l₀ from the declared running cost, but "
+                "none is attached. To fix, call attach_running_cost(fn) (NeuralPMP does it "
+                "when it builds or loads its policy)."
+            )
+        return self._declared_l0(q).to(q.dtype)
+
+    def _heads(
+        self, out: torch.Tensor, q: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         n, m = self.state_dim, self.control_dim
         a = out[:, :n] * self.drift_scale
         b_mat = out[:, n : n + n * m].reshape(-1, n, m) * self.input_scale[:, None]
-        l0 = out[:, n + n * m] * self.cost_scale
+        l0 = self._l0(q) if self.declared_cost else out[:, n + n * m] * self.cost_scale
         return a, b_mat, l0
 
     def parts(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -346,7 +368,7 @@ class ControlAffineHamiltonianNet(_Scaled):
         out = self.body((q - self.q_shift) / self.q_scale)
         if self.skip is not None:
             out = out + self.skip((q - self.q_shift) / self.skip_scale)
-        return self._heads(out)
+        return self._heads(out, q)
 
     def _control(self, b: torch.Tensor) -> torch.Tensor:
         u = -0.5 * b / self.control_weights
@@ -380,16 +402,36 @@ class ControlAffineHamiltonianNet(_Scaled):
         out = torch.nn.functional.linear(z, linears[-1].weight, linears[-1].bias)
         if self.skip is not None:
             out = out + self.skip((q - self.q_shift) / self.skip_scale)
-        a, b_mat, l0 = self._heads(out)
+        n_out = n + n * m
+        a = out[:, :n] * self.drift_scale
+        b_mat = out[:, n:n_out].reshape(-1, n, m) * self.input_scale[:, None]
         b = torch.einsum("bnm,bn->bm", b_mat, p)
         u = self._control(b)
         h_p = a + torch.einsum("bnm,bm->bn", b_mat, u)
         # cotangent of the MLP output for ∂h/∂q
         co_a = p * self.drift_scale
         co_b = (p[:, :, None] * u[:, None, :]) * self.input_scale[:, None]
-        co_l = self.cost_scale.expand(q.shape[0], 1)
-        co = torch.cat([co_a, co_b.reshape(-1, n * m), co_l], 1)
+        parts = [co_a, co_b.reshape(-1, n * m)]
+        if not self.declared_cost:
+            parts.append(self.cost_scale.expand(q.shape[0], 1))
+        co = torch.cat(parts, 1)
         g = _pull_back(linears, derivs, co @ linears[-1].weight) / self.q_scale
         if self.skip is not None:
             g = g + (co @ self.skip.weight) / self.skip_scale
+        if self.declared_cost:
+            g = g + self._l0_grad(q)
         return g, h_p
+
+    def _l0_grad(self, q: torch.Tensor) -> torch.Tensor:
+        """``∇l₀(q) [B, n]`` of the declared cost, differentiable where ``q`` carries a
+        graph (training flows backpropagate through it)."""
+        if q.requires_grad and torch.is_grad_enabled():
+            qq, graph = q, True
+        else:
+            qq, graph = q.detach().requires_grad_(True), False
+        with torch.enable_grad():
+            l0 = self._l0(qq)
+            if not l0.requires_grad:  # a cost without a state part: ∇l₀ = 0
+                return torch.zeros_like(q)
+            (grad,) = torch.autograd.grad(l0.sum(), qq, create_graph=graph, allow_unused=True)
+        return torch.zeros_like(q) if grad is None else grad

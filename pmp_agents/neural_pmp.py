@@ -53,6 +53,20 @@ _PHASES = ("forward", "backward", "both")
 _VALIDATION_SEED_OFFSET = 7919
 
 
+class _declared_state_cost:  # noqa: N801 (used like a function)
+    """``l₀(q) = l(q, c)``: the declared running cost at the box point ``c`` of least control
+    cost (0 clipped into the box), i.e. the state part of ``l = l₀(q) + Σ R_i u_i²``. A
+    picklable callable: free under SPEC §8 (the cost is the user's own formula)."""
+
+    def __init__(self, problem) -> None:
+        self.problem = problem
+
+    def __call__(self, q: torch.Tensor) -> torch.Tensor:
+        lo, hi = self.problem.control_bounds(q)
+        c = torch.zeros_like(lo).clamp(lo, hi).expand(q.shape[0], self.problem.control_dim)
+        return self.problem.running_cost(q, c)
+
+
 class NeuralPMP(BaseAlgorithm):
     """NeuralPMP: reduced-Hamiltonian learning with PMP (paper §4), SB3 API.
 
@@ -309,11 +323,13 @@ class NeuralPMP(BaseAlgorithm):
         if structure == "control_affine":
             arch["hamiltonian_hidden"] = (32, 32)
             arch["hamiltonian_linear_skip"] = True
+            arch["hamiltonian_declared_cost"] = True
         arch.update(self.policy_kwargs)
         self.policy = self.policy_class(
             self.observation_space, self.action_space, self.lr_schedule, state_dim=n, **arch
         )
         self.policy = self.policy.to(self.device).double()
+        self.policy.attach_running_cost(_declared_state_cost(pb))
         self.policy.use_decoder_hamiltonian = "backward" in self._completed
         self._build_optimizers()
         self._access = SystemAccess(pb, self.config.access, self._counts)

@@ -68,6 +68,7 @@ _ARCH_KEYS = (
     "activation",
     "hamiltonian_structure",
     "hamiltonian_linear_skip",
+    "hamiltonian_declared_cost",
 )
 
 #: valid ``hamiltonian_structure`` values
@@ -109,6 +110,8 @@ class HamiltonianPolicy(BasePolicy):
     :param hamiltonian_structure: ``"mlp"`` or ``"control_affine"``.
     :param hamiltonian_linear_skip: give the control-affine ``h_θ``/``h_λ`` a linear skip
         path of ``q`` (see :class:`~pmp_agents.nets.ControlAffineHamiltonianNet`).
+    :param hamiltonian_declared_cost: the control-affine ``h_θ``/``h_λ`` take ``l₀(q)``
+        from the declared running cost (:meth:`attach_running_cost`) instead of learning it.
     :param control_weights: the problem's declared ``R`` (length ``m``, all > 0).
     """
 
@@ -128,6 +131,7 @@ class HamiltonianPolicy(BasePolicy):
         activation: str = "tanh",
         hamiltonian_structure: str = "mlp",
         hamiltonian_linear_skip: bool = False,
+        hamiltonian_declared_cost: bool = False,
         control_weights: Sequence[float] | None = None,
         **unused: Any,
     ) -> None:
@@ -159,6 +163,7 @@ class HamiltonianPolicy(BasePolicy):
             return ControlAffineHamiltonianNet(
                 n, m, hamiltonian_hidden, activation, control_weights, low, high,
                 linear_skip=hamiltonian_linear_skip,
+                declared_cost=hamiltonian_declared_cost,
             )  # fmt: skip
 
         self.hamiltonian = make_h()
@@ -189,6 +194,7 @@ class HamiltonianPolicy(BasePolicy):
             "activation": activation,
             "hamiltonian_structure": hamiltonian_structure,
             "hamiltonian_linear_skip": bool(hamiltonian_linear_skip),
+            "hamiltonian_declared_cost": bool(hamiltonian_declared_cost),
             "control_weights": list(control_weights),
         }
         # set by the algorithm: the acting Hamiltonian (False -> h_θ, True -> h_λ)
@@ -203,6 +209,13 @@ class HamiltonianPolicy(BasePolicy):
         return data
 
     # ------------------------------------------------------------------ nets
+    def attach_running_cost(self, l0) -> None:
+        """Give the control-affine Hamiltonians with ``declared_cost`` the declared
+        ``l₀(q [B, n]) -> [B]`` (a callable; not saved, re-attached on load)."""
+        for net in (self.hamiltonian, self.decoder_hamiltonian):
+            if getattr(net, "declared_cost", False):
+                net.attach_running_cost(l0)
+
     def set_scales(self, q_shift, q_scale, p_scale) -> None:
         """Set the fixed input/output normalisation of every net (``[n]`` tensors)."""
         for net in (

@@ -135,10 +135,14 @@ def test_discrete_pmp_counts_its_jacobians():
 
 
 class NoDynamicsPendulum(PendulumProblem):
+    """Only the declared problem is left: the costs ``l``, ``g`` (the user's own formulas,
+    SPEC §8) work; everything that reveals ``f`` raises."""
+
     def _refuse(self, *args, **kwargs):
         raise AssertionError("predict touched the true system")
 
-    dynamics = running_cost = dynamics_jacobian_u = optimal_control = _refuse
+    dynamics = dynamics_jacobian_u = optimal_control = _refuse
+    reduced_hamiltonian = hamiltonian = integrate_interval = _refuse
 
 
 def test_predict_never_touches_the_true_dynamics(tmp_path):

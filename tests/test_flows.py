@@ -111,10 +111,17 @@ def test_analytic_gradients_equal_autograd():
             linear_skip=True,
         ).double(),
     ]
-    with torch.no_grad():  # the skip path starts at zero: give it weights and a scale
-        nets[-1].skip.weight.normal_()
-        nets[-1].skip.bias.normal_()
-        nets[-1].skip_scale.uniform_(0.1, 1.0)
+    declared = ControlAffineHamiltonianNet(
+        3, 2, (16,), control_weights=(0.5, 2.0), control_low=(-1.0, -2.0),
+        control_high=(1.0, 0.5), linear_skip=True, declared_cost=True,
+    ).double()  # fmt: skip
+    declared.attach_running_cost(lambda q: (q[:, 0] * q[:, 1]).sin() + q.pow(4).sum(1))
+    nets.append(declared)
+    with torch.no_grad():  # the skip paths start at zero: give them weights and a scale
+        for net in nets[-2:]:
+            net.skip.weight.normal_()
+            net.skip.bias.normal_()
+            net.skip_scale.uniform_(0.1, 1.0)
     for net in nets:
         n = net.state_dim
         net.set_scales(torch.randn(n), torch.rand(n) + 0.5, torch.rand(n) + 0.5)

@@ -28,13 +28,29 @@ from typing import Any
 import numpy as np
 import torch
 
-from pmp_agents.envs import get_problem
+from pmp_agents.envs import ControlEnv, get_problem, resolve_problem
 
 __all__ = ["main", "run"]
 
 
 def _budget(text: str) -> int | None:
     return None if text == "default" else int(text)
+
+
+def _problem(env_id: str):
+    """A registered id, or a user's problem as ``"module:Class"`` (e.g. the README's
+    ``custom_problem:DampedOscillator`` with ``examples/`` on the path)."""
+    return resolve_problem(env_id) if ":" in env_id else get_problem(env_id)
+
+
+def _zero_control_cost(problem, q0: torch.Tensor) -> float:
+    """Mean J of the box point of least control cost held constant (the "do nothing" row)."""
+    from pmp_agents.envs import rollout
+
+    lo, hi = problem.control_bounds(q0)
+    c = torch.zeros_like(lo).clamp(lo, hi)
+    controls = c.expand(q0.shape[0], problem.num_steps, problem.control_dim).contiguous()
+    return float(rollout(problem, q0, controls=controls).total_cost.mean())
 
 
 def _oracle(problem, q0: torch.Tensor) -> torch.Tensor:
@@ -57,18 +73,20 @@ def run(
     from pmp_agents import NeuralPMP
     from pmp_agents.evaluation import rollout_model
 
-    problem = get_problem(env_id)
+    problem = _problem(env_id)
     sets = {
         "val": problem.sample_initial_states(n_val, "test", np.random.default_rng(val_seed)),
         "test": problem.sample_initial_states(n_test, "test", np.random.default_rng(test_seed)),
     }
     sets = {k: v.double() for k, v in sets.items()}
     oracle = {k: float(_oracle(problem, q0).mean()) for k, q0 in sets.items()}
+    zero = {k: _zero_control_cost(problem, q0) for k, q0 in sets.items()}
     records = []
     for budget in budgets:
         for seed in seeds:
             tic = time.perf_counter()
-            model = NeuralPMP(env_id, seed=seed, **overrides).learn(budget)
+            env = ControlEnv(problem) if ":" in env_id else env_id
+            model = NeuralPMP(env, seed=seed, **overrides).learn(budget)
             train_s = time.perf_counter() - tic
             rec: dict[str, Any] = {
                 "env": env_id, "budget": budget or "default", "seed": seed,
@@ -78,6 +96,7 @@ def run(
             for name, q0 in sets.items():
                 j = float(rollout_model(model, problem, q0).total_cost.mean())
                 rec[f"J_{name}"], rec[f"oracle_{name}"] = j, oracle[name]
+                rec[f"zero_{name}"] = zero[name]
                 rec[f"gap_{name}"] = j / oracle[name] - 1.0
             print(json.dumps(rec), flush=True)
             records.append(rec)
@@ -91,8 +110,8 @@ def summary(records: list[dict[str, Any]]) -> str:
         groups.setdefault((r["env"], str(r["budget"])), []).append(r)
     lines = [
         "| env | budget | counted evaluations (mean) | seeds | validation gap: mean / worst |"
-        " test gap: mean / worst | train s (mean) |",
-        "|---|---|---|---|---|---|---|",
+        " test gap: mean / worst | test J: mean (oracle, zero control) | train s (mean) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for (env, budget), rs in groups.items():
         evals = np.mean([r["counts"]["total"] for r in rs])
@@ -101,6 +120,8 @@ def summary(records: list[dict[str, Any]]) -> str:
         lines.append(
             f"| {env} | {budget} | {evals:,.0f} | {len(rs)} | {np.mean(val):+.2f} % / "
             f"{max(val):+.2f} % | {np.mean(test):+.2f} % / {max(test):+.2f} % | "
+            f"{np.mean([r['J_test'] for r in rs]):.4g} ({rs[0]['oracle_test']:.4g}, "
+            f"{rs[0].get('zero_test', float('nan')):.4g}) | "
             f"{np.mean([r['train_s'] for r in rs]):.0f} |"
         )
     return "\n".join(lines)
@@ -113,7 +134,10 @@ def build_parser() -> argparse.ArgumentParser:
         "(validation states for choices, test states reported).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument("--envs", nargs="+", default=["Pendulum-cont", "CartPole-cont"])
+    parser.add_argument(
+        "--envs", nargs="+", default=["Pendulum-cont", "CartPole-cont"],
+        help="registered ids or 'module:Class' problems",
+    )  # fmt: skip
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument(
         "--budgets", nargs="+", default=["default"], help="'default' or counted evaluations"

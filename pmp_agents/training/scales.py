@@ -48,7 +48,7 @@ def control_span(
     :param cost_zero: mean zero-control cost ``J₀`` (≥ 0).
     :param centre: ``c`` ``[m]``.
     """
-    lo, hi = (b.reshape(-1) for b in access.control_bounds(centre[None]))
+    lo, hi = (b.reshape(-1) for b in access.control_bounds(starts))
     half = 0.5 * (hi - lo)
     if access.control_weights is not None:
         r = torch.as_tensor(access.control_weights, dtype=half.dtype)
@@ -84,7 +84,7 @@ def fit_scales(
     pick = torch.randperm(pool.shape[0], generator=generator)[: min(_ROLLOUT_STATES, batch_size)]
     starts = pool[pick]
     lo, hi = access.control_bounds(starts)
-    centre = torch.zeros_like(lo).clamp(lo, hi)  # the box point of least control cost
+    centre = torch.zeros_like(lo).clamp(lo, hi)  # [m]: the box point of least control cost
     states, span = [], None
     for frac in _CONTROLS:  # 0 first: its cost J₀ sets the span of the other two
         u = centre if frac == 0.0 else (centre + frac * span).clamp(lo, hi)
@@ -95,7 +95,7 @@ def fit_scales(
         if frac == 0.0:
             finite = res.total_cost[torch.isfinite(res.total_cost)]
             cost_zero = float(finite.mean()) if finite.numel() else 1.0
-            span = control_span(access, cost_zero, centre[0], starts)
+            span = control_span(access, cost_zero, centre, starts)
     qs = torch.cat(states)
     qs = qs[torch.isfinite(qs).all(1)]
     q_shift, q_scale = qs.mean(0), qs.std(0).clamp_min(1e-6)
@@ -104,9 +104,9 @@ def fit_scales(
     f_c, f_u = access.control_jacobian_fd(sub)
     fu = f_u.abs().sum(-1).mean(0)
     du = float(span.max())
-    zero = centre[:1].expand(sub.shape[0], -1)
+    zero = centre.expand(sub.shape[0], -1)
     l0 = access.running_cost(sub, zero).detach()
-    dl = (access.running_cost(sub, (zero + span).clamp(lo[:1], hi[:1])) - l0).abs().mean()
+    dl = (access.running_cost(sub, torch.minimum(zero + span, hi)) - l0).abs().mean()
     relevance = torch.where(fu > 1e-12, dl / (fu * du).clamp_min(1e-12), torch.zeros_like(fu))
     # costate = ∂J/∂q: zero-control cost over the state scale, or the control relevance
     p_scale = _floor(torch.maximum(torch.minimum(rms_g, cost_zero / q_scale), relevance))

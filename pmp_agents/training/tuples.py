@@ -141,13 +141,15 @@ class TupleData:
         return out
 
     def _tuple_fit(self, net, b: dict[str, torch.Tensor], s_f, s_l) -> torch.Tensor:
+        """``a + B u = f`` (and ``l₀ + R u² = l`` where ``l₀`` is learned, not declared)."""
         a, b_mat, l0 = net.parts(b["q"])
         f_hat = a + torch.einsum("bnm,bm->bn", b_mat, b["u"])
-        l_hat = l0 + (net.control_weights * b["u"] * b["u"]).sum(-1)
         kind = self.cfg.loss_type
-        return regression_loss(f_hat / s_f, b["f"] / s_f, kind) + regression_loss(
-            l_hat / s_l, b["l"][:, 0] / s_l, kind
-        )
+        loss = regression_loss(f_hat / s_f, b["f"] / s_f, kind)
+        if getattr(net, "declared_cost", False):
+            return loss
+        l_hat = l0 + (net.control_weights * b["u"] * b["u"]).sum(-1)
+        return loss + regression_loss(l_hat / s_l, b["l"][:, 0] / s_l, kind)
 
     def local_fit(self, net) -> torch.Tensor:
         """Tuple fit on the local memory, normalised by its own spread."""
