@@ -34,8 +34,8 @@ class NeuralPMPConfig:
         (values of ``f`` at chosen points and rollouts, counted) or ``"jacobians"`` (also
         ``f_q``, ``f_u``; needed by ``gradient_matching``; rows are labelled white-box).
     :param hamiltonian_structure: ``"mlp"`` (the paper's ``h_θ``), ``"control_affine"``
-        (``h = p·a(q) + l₀(q) + min_u(B(q)ᵀp·u + R u²)``) or ``"auto"`` (control-affine
-        when the problem declares ``control_weights``).
+        (``h = p·a(q) + l₀(q) + min_u(B(q)ᵀp·u + R u²)`` with the declared ``l₀``) or
+        ``"auto"`` (control-affine when the problem declares ``control_weights``).
     :param normalize: input/output scales from data (ours) instead of unit scales (paper).
 
     Phase 1, ``Forward(T)``:
@@ -46,8 +46,8 @@ class NeuralPMPConfig:
     :param beta1: weight of Hamiltonian matching ``‖h_θ − (p·f + l)‖²`` (paper 10).
     :param gradient_matching: weight of ``‖∇h_θ − (∂H/∂q, f)‖²`` (needs
         ``access="jacobians"``; 0 by default).
-    :param dynamics_fit: weight of the structured net's tuple fit ``a + B u = f(q, u)``,
-        ``l₀ + R u² = l(q, u)`` on the replay and the local memory (values of ``f``).
+    :param dynamics_fit: weight of the structured net's tuple fit ``a + B u = f(q, u)``
+        on the replay and the local memory (values of ``f``).
     :param n_train_states: fixed pool of train states (paper 640).
     :param batch_size: ``q0`` per iteration (paper 32); also the pool states per cost search.
     :param hamiltonian_batch_size: replay tuples per ``h_θ`` step.

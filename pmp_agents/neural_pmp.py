@@ -54,17 +54,19 @@ _VALIDATION_SEED_OFFSET = 7919
 
 
 class _declared_state_cost:  # noqa: N801 (used like a function)
-    """``l₀(q) = l(q, c)``: the declared running cost at the box point ``c`` of least control
-    cost (0 clipped into the box), i.e. the state part of ``l = l₀(q) + Σ R_i u_i²``. A
-    picklable callable: free under SPEC §8 (the cost is the user's own formula)."""
+    """``l₀(q) = l(q, c) − Σ R_i c_i²``: the state part of ``l = l₀(q) + Σ R_i u_i²`` from
+    the declared running cost at the box point ``c`` nearest 0. A picklable callable; free
+    under SPEC §8 (the cost is the user's own formula)."""
 
     def __init__(self, problem) -> None:
         self.problem = problem
 
     def __call__(self, q: torch.Tensor) -> torch.Tensor:
         lo, hi = self.problem.control_bounds(q)
-        c = torch.zeros_like(lo).clamp(lo, hi).expand(q.shape[0], self.problem.control_dim)
-        return self.problem.running_cost(q, c)
+        c = torch.zeros_like(lo).clamp(lo, hi)
+        r = torch.as_tensor(self.problem.control_weights, dtype=q.dtype, device=q.device)
+        l_c = self.problem.running_cost(q, c.expand(q.shape[0], self.problem.control_dim))
+        return l_c - (r * c * c).sum()
 
 
 class NeuralPMP(BaseAlgorithm):
@@ -85,8 +87,8 @@ class NeuralPMP(BaseAlgorithm):
     ``access="jacobians"`` (white-box, needed by ``gradient_matching``) counts ``n + m``
     per Jacobian. ``num_timesteps`` is the total of counted evaluations, so
     ``learn(total_timesteps=B)`` is a real budget comparable to PPO/SAC's env steps times
-    ``4·substeps``. ``predict`` uses the learned model and the declared terminal cost only:
-    never ``f``, ``f_u``, the true ``u*`` or the true running cost.
+    ``4·substeps``. ``predict`` uses the learned model and the declared problem only
+    (SPEC §8): never ``f``, ``f_u`` or the true ``u*``.
 
     **Presets** (:data:`~pmp_agents.config.PRESETS`, typed
     :class:`~pmp_agents.config.NeuralPMPConfig`; keyword arguments override fields).
@@ -99,10 +101,13 @@ class NeuralPMP(BaseAlgorithm):
 
     1. ``h_θ`` with the structure of control-affine problems
        (:class:`~pmp_agents.nets.ControlAffineHamiltonianNet`,
-       ``h = p·a(q) + l₀(q) + min_u(B(q)ᵀp·u + R u²)``, plus a linear skip path), fitted on
-       *values* of ``f``: the tuple fit ``a + B û = f(q, û)`` at a few nodes of the model's
-       own flows (``nodes_per_flow``) and at random controls around the train states
-       (``local_samples``), normalised by scales from a few counted rollouts;
+       ``h = p·a(q) + l₀(q) + min_u(B(q)ᵀp·u + R u²)``, plus a linear skip path), where
+       ``l₀(q) = l(q, 0)`` is the declared running cost (the user's formula, not learned)
+       and ``a``, ``B`` are fitted on *values* of ``f``: the tuple fit
+       ``a + B û = f(q, û)`` at a few nodes of the model's own flows (``nodes_per_flow``)
+       and at random controls around the train states (``local_samples``, within the
+       control span the zero-control cost can pay for), normalised by scales from a few
+       counted rollouts;
     2. costates chosen by the cost predicted along the model's own flow (a cross-entropy
        multi-start search, distilled into ``P_φ``);
     3. acting solves the PMP boundary-value problem of the learned ``h`` (Newton + Riccati

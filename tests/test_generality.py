@@ -97,3 +97,19 @@ def test_defaults_control_the_wide_box_double_integrator():
     j = float(rollout_model(model, pb, q0).total_cost.mean())
     j_star = float(_zoh_riccati_cost(pb, q0).mean())
     assert j / j_star - 1 < 0.03, (j, j_star)
+
+
+def test_declared_state_cost_is_the_state_part_of_l_even_when_the_box_excludes_zero():
+    """``h_θ``'s ``l₀`` is the declared ``l(q, c) − Σ R c²`` (``c`` the box point nearest 0),
+    so ``l₀ + R u² = l`` exactly; NeuralPMP attaches it to both Hamiltonians."""
+    from pmp_agents.neural_pmp import _declared_state_cost
+
+    pb = DoubleIntegratorProblem()
+    pb._low_np, pb._high_np = np.array([1.0]), np.array([3.0])  # box [1, 3]: c = 1
+    pb.__dict__.pop("_bounds_cache", None)
+    q = torch.randn(5, 2, dtype=torch.float64)
+    torch.testing.assert_close(_declared_state_cost(pb)(q), (q * q).sum(1))
+    model = NeuralPMP(ControlEnv(DoubleIntegratorProblem()), seed=0)
+    for net in (model.policy.hamiltonian, model.policy.decoder_hamiltonian):
+        assert net.declared_cost
+        torch.testing.assert_close(net.parts(q)[2], (q * q).sum(1))
