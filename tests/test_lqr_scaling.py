@@ -101,7 +101,8 @@ def test_quick_study_writes_records_json_figure_and_page(tmp_path):
     assert oracle["oracle_s"] > 0 and oracle["gap_test"] > -1e-6
     ppo = next(r for r in results["records"] if r["kind"] == "ppo")
     assert ppo["f_evals"] == ppo["env_steps"] * ppo["f_per_step"]
-    assert ppo["f_evals"] <= results["protocol"]["ppo_cap_f_evals"]
+    cap, per_update = results["protocol"]["ppo_cap_f_evals"], 8 * 16 * ppo["f_per_step"]
+    assert cap <= ppo["f_evals"] < cap + per_update  # PPO stops after the update crossing it
     assert ppo["curve"]["f_evals"] and ppo["predict_ms_per_step"] > 0
     # the files: raw JSON next to the page, the figure, and a page that re-renders from it
     raw = docs.parent / "lqr_scaling" / "results.json"

@@ -115,6 +115,12 @@ def log_grid(start: int, stop: int, per_octave: int = 2) -> list[int]:
     return [int(b) for b in grid]
 
 
+def eval_states(n: int, state_budget: int, low: int, high: int) -> int:
+    """Validation (and test) states per size: ``state_budget / n`` clipped to ``[low, high]``
+    (NeuralPMP's closed-loop evaluation costs grow steeply with n)."""
+    return int(min(high, max(low, state_budget // n)))
+
+
 def git_commit() -> dict[str, Any]:
     """The repository's HEAD and whether the working tree differs from it."""
     root = Path(__file__).resolve().parents[2]
@@ -401,9 +407,12 @@ def run_study(args: argparse.Namespace, log=print) -> dict[str, Any]:
     records_dir = out / "records"
     records_dir.mkdir(parents=True, exist_ok=True)
     sub = not args.in_process
-    common = {"n_val": args.n_val, "n_test": args.n_test, "n_latency": args.n_latency}
-    if args.quick:
-        common["quick"] = True
+
+    def common(n: int) -> dict[str, Any]:
+        size = eval_states(n, args.eval_state_budget, args.n_eval_min, args.n_eval_max)
+        out = {"n_val": size, "n_test": size, "n_latency": args.n_latency}
+        return {**out, "quick": True} if args.quick else out
+
     records = []
     # 1. NeuralPMP at the default budget, then at multiples of its counted total; every run
     #    records its phase-1 learning curve on one fixed grid (the points its count reaches)
@@ -411,19 +420,23 @@ def run_study(args: argparse.Namespace, log=print) -> dict[str, Any]:
     for n in args.ns:
         for seed in args.seeds:
             env_id = f"LQR-n{n}"
-            base = {"kind": "neuralpmp", "env_id": env_id, "seed": seed, "curve_grid": grid,
-                    **common}  # fmt: skip
+            base = {"kind": "neuralpmp", "env_id": env_id, "seed": seed, **common(n)}
+            if n <= args.curve_max_n:
+                base["curve_grid"] = grid
             default = _execute({**base, "multiple": 1, "budget": None}, records_dir, sub, log)
             records.append(default)
             if "error" in default:
                 continue
-            for mult in args.multiples:
+            for mult in (
+                args.multiples if args.multiples_ns is None or n in args.multiples_ns else []
+            ):
                 job = {**base, "multiple": mult, "budget": int(mult * default["f_evals"])}
                 records.append(_execute(job, records_dir, sub, log))
     # 2. the oracle
     if not args.skip_oracle:
         for n in args.ns:
-            job = {"kind": "oracle", "env_id": f"LQR-n{n}", "seed": 0, "n_test": args.n_test}
+            job = {"kind": "oracle", "env_id": f"LQR-n{n}", "seed": 0,
+                   "n_test": common(n)["n_test"]}  # fmt: skip
             if args.quick:
                 job["quick"] = True
             records.append(_execute(job, records_dir, sub, log))
@@ -433,7 +446,7 @@ def run_study(args: argparse.Namespace, log=print) -> dict[str, Any]:
             cap = int(args.ppo_cap)
             grid = log_grid(min(args.curve_start, cap), cap, args.curve_per_octave)
             job = {"kind": "ppo", "env_id": f"LQR-n{n}", "seed": seed, "cap_f_evals": cap,
-                   "curve_grid": grid, **common}  # fmt: skip
+                   "curve_grid": grid, **common(n)}  # fmt: skip
             records.append(_execute(job, records_dir, sub, log))
     # every record on disk (earlier invocations included), newest first per name
     all_records = [json.loads(p.read_text()) for p in sorted(records_dir.glob("*.json"))]
@@ -452,7 +465,10 @@ def run_study(args: argparse.Namespace, log=print) -> dict[str, Any]:
 def protocol(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "ns": list(args.ns), "seeds": list(args.seeds), "multiples": list(args.multiples),
-        "n_val": args.n_val, "n_test": args.n_test, "n_latency": args.n_latency,
+        "eval_states": {n: eval_states(n, args.eval_state_budget, args.n_eval_min,
+                                       args.n_eval_max) for n in sorted({*args.ns, *args.ppo_ns})},
+        "n_latency": args.n_latency, "curve_max_n": args.curve_max_n,
+        "multiples_ns": args.multiples_ns,
         "val_seed": VAL_SEED, "test_seed": TEST_SEED, "target_gap": TARGET_GAP,
         "curve_start": args.curve_start, "curve_stop": args.curve_stop,
         "curve_per_octave": args.curve_per_octave,
@@ -631,6 +647,28 @@ def plot(summary: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+def curve_table(records: list[dict[str, Any]]) -> list[str]:
+    """Markdown: every run's validation gap at each point of its learning curve."""
+    runs = [r for r in records if r.get("curve") and "error" not in r]
+    if not runs:
+        return []
+    grid = sorted({b for r in runs for b in r["curve"]["budget"]})
+    head = "| run | " + " | ".join(f"{b:,}" for b in grid) + " | end of run |"
+    lines = ["", "### Learning curves: validation gap at counted f evaluations", "",
+             "NeuralPMP: phase 1 as it stands; PPO: its policy at that count.", "",
+             head, "|---|" + "---|" * (len(grid) + 1)]  # fmt: skip
+    order = {"neuralpmp": 0, "ppo": 1}
+    for r in sorted(runs, key=lambda r: (order[r["kind"]], r["n"], r.get("multiple") or 0)):
+        at = dict(zip(r["curve"]["budget"], r["curve"]["gap"], strict=True))
+        name = f"{'NeuralPMP' if r['kind'] == 'neuralpmp' else 'PPO'} n={r['n']}"
+        if r["kind"] == "neuralpmp":
+            name += " default" if r.get("multiple") == 1 else f" {r['multiple']}×"
+        cells = ["" if b not in at else _fmt_pct(at[b]) for b in grid]
+        end = f"{_fmt_pct(r['gap_val'])} at {r['f_evals']:,}"
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {end} |")
+    return lines
+
+
 def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: str) -> str:
     """The markdown page (also written to ``docs``)."""
     s = summarise(results["records"])
@@ -654,20 +692,25 @@ def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: 
         "steps). Gap = J/J* − 1 with J the mean true-dynamics cost of the closed-loop model "
         "(`pmp_agents.evaluation.rollout_model`, the env's RK4) and J* the exact Riccati optimum "
         "(`problem.riccati_optimum`) on the same states.",
-        f"* Validation states: {p['n_val']} of the test distribution, rng seed {p['val_seed']} "
-        f'(every "reached 1 %" is decided on them). Test states: {p["n_test"]}, rng seed '
-        f"{p['test_seed']} (reported only).",
+        "* Validation states: the test distribution, rng seed "
+        f'{p["val_seed"]} (every "reached 1 %" is decided on them); test states: rng seed '
+        f"{p['test_seed']} (reported only). As many of each per n (n: states) = "
+        + ", ".join(f"{n}: {k}" for n, k in p["eval_states"].items())
+        + " — fewer at large n because NeuralPMP's closed-loop evaluation (its "
+        "`sweep_feedback` controller) costs ≈ 0.03 / 0.13 / 0.28 / 1.1 s per state-episode at "
+        "n = 4 / 8 / 16 / 32 on this machine.",
         f"* NeuralPMP: `NeuralPMP(id, seed=s).learn()` (default budget) and "
-        f"`learn(total_timesteps=k × the default's counted total)` for k in {p['multiples']}, "
-        f"training seeds {p['seeds']}. Evaluations to 1 %: the smallest counted total "
+        f"`learn(total_timesteps=k × the default's counted total)` for k in {p['multiples']} "
+        f"(on n = {p['multiples_ns'] or 'all'}), training seeds {p['seeds']}. "
+        "Evaluations to 1 %: the smallest counted total "
         "(`model.access_counts['total']`) at which the validation gap is ≤ 1 % — at the end of "
         "a run, or at a point of the learning curve of any run (`CurveCallback` on the "
-        f"validation states, one grid for every run: {p['curve_per_octave']} points per "
-        f"doubling from {p['curve_start']:,} f evaluations; the curve covers phase 1, whose "
-        "model is then "
-        "evaluated as it stands). The end-of-run-only value is in the JSON "
-        "(`evals_to_1pct_end_of_run`). The resolution is the grid's, a factor "
-        f"2^(1/{p['curve_per_octave']}).",
+        f"validation states, one grid for every run: from {p['curve_start']:,} f "
+        f"evaluations, a factor 2^(1/{p['curve_per_octave']}) apart, "
+        f"for n ≤ {p['curve_max_n']}; the "
+        "curve covers phase 1, whose model is evaluated as it stands, before phase 2). "
+        "The end-of-run-only value is in the JSON "
+        "(`evals_to_1pct_end_of_run`). The resolution is the grid's.",
         f"* `learn` s: wall time of `learn()` at the default budget, curve evaluations excluded. "
         f"`predict` ms/step: median over {p['n_latency']} test episodes × 40 steps of one "
         "`predict(obs, state=state, episode_start=...)` call on one observation. Memory: peak "
@@ -681,8 +724,9 @@ def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: 
         f"for LQR-n), observing (q, t/T) (the optimal feedback is time-varying); seeds "
         f"{p['ppo_seeds']}; cap {p['ppo_cap_f_evals']:,} counted f evaluations (env steps × "
         "the RK4's 4·substeps evaluations per step). Its learning curve on the validation "
-        f"states ({p['curve_per_octave']} points per doubling from {p['curve_start']:,} "
-        "to the cap) gives the evaluations to 1 %, or the best gap within the cap.",
+        f"states (from {p['curve_start']:,} to the cap, a factor "
+        f"2^(1/{p['curve_per_octave']}) apart) "
+        "gives the evaluations to 1 %, or the best gap within the cap.",
         "* Growth exponent: least squares of log(evaluations to 1 %) on log n (median over "
         "seeds) over the n that reached 1 % (every seed).",
         f"* Machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, torch {m['torch']}, "
@@ -743,6 +787,7 @@ def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: 
                 f"{_fmt_pct(r['gap_val'])} | {_fmt_pct(r['gap_test'])} | "
                 f"{_fmt_f(r['learn_s'], '.0f')} | {_fmt_f(r['peak_rss_mib'], '.0f')} |"
             )
+    lines += curve_table(results["records"])
     lines += ["", "## Growth exponent of evaluations to 1 %", ""]
     for algo, label in (("neuralpmp", "NeuralPMP"), ("ppo", "PPO")):
         f = s["fits"][algo]
@@ -786,15 +831,34 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0], help="NeuralPMP seeds")
     parser.add_argument("--multiples", nargs="*", type=float, default=[2, 4],
                         help="larger NeuralPMP budgets, × the default's counted total")  # fmt: skip
-    parser.add_argument("--n-val", type=int, default=200, help="validation states")
-    parser.add_argument("--n-test", type=int, default=500, help="test states")
-    parser.add_argument("--n-latency", type=int, default=5, help="episodes timed for predict")
-    parser.add_argument("--curve-start", type=int, default=4000, help="curve grid, f evals")
+    parser.add_argument(
+        "--multiples-ns",
+        nargs="*",
+        type=int,
+        default=None,
+        help="the n that get the larger budgets (default: all)",
+    )
+    parser.add_argument(
+        "--eval-state-budget",
+        type=int,
+        default=2048,
+        help="validation = test states per n: this / n, clipped",
+    )
+    parser.add_argument("--n-eval-min", type=int, default=32)
+    parser.add_argument("--n-eval-max", type=int, default=200)
+    parser.add_argument("--n-latency", type=int, default=3, help="episodes timed for predict")
+    parser.add_argument(
+        "--curve-max-n",
+        type=int,
+        default=32,
+        help="NeuralPMP learning curves only up to this n (costly evaluations)",
+    )
+    parser.add_argument("--curve-start", type=int, default=8000, help="curve grid, f evals")
     parser.add_argument("--curve-stop", type=int, default=4_096_000, help="curve grid end")
-    parser.add_argument("--curve-per-octave", type=int, default=2)
+    parser.add_argument("--curve-per-octave", type=int, default=1)
     parser.add_argument("--ppo-ns", nargs="*", type=int, default=[2, 8, 32])
     parser.add_argument("--ppo-seeds", nargs="+", type=int, default=[0])
-    parser.add_argument("--ppo-cap", type=float, default=2e6, help="PPO cap, f evaluations")
+    parser.add_argument("--ppo-cap", type=float, default=1e6, help="PPO cap, f evaluations")
     parser.add_argument("--skip-oracle", action="store_true")
     parser.add_argument("--out", type=Path, default=Path("runs/lqr_scaling"))
     parser.add_argument("--docs", type=Path, default=None, help="markdown page to write")
@@ -827,7 +891,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if args.quick:
         args.ns = args.ns if args.ns != [2, 4, 8, 16, 32, 64] else [2, 4]
         args.ppo_cap = min(args.ppo_cap, 4_000)
-        args.n_val, args.n_test, args.n_latency = min(args.n_val, 16), min(args.n_test, 16), 1
+        args.eval_state_budget, args.n_eval_min, args.n_eval_max, args.n_latency = 16, 8, 16, 1
         args.curve_start, args.curve_stop = 500, 64_000
     results = run_study(args, log=lambda msg: print(msg, flush=True))
     if args.docs is not None:
