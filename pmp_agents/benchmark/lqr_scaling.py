@@ -531,6 +531,7 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
             "predict_ms_per_step": _median([r["predict_ms_per_step"] for r in defaults]),
             "peak_rss_mib": _median([r["peak_rss_mib"] for r in defaults]),
             "rss_before_model_mib": _median([r["rss_before_model_mib"] for r in defaults]),
+            "peak_rss_learn_mib": _median([r.get("peak_rss_learn_mib") for r in defaults]),
             "runs": [
                 {k: r.get(k) for k in RUN_FIELDS}
                 for r in sorted(npmp, key=lambda r: (r["seed"], r.get("multiple") or 0))
@@ -714,9 +715,10 @@ def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: 
         f"* `learn` s: wall time of `learn()` at the default budget, curve evaluations excluded. "
         f"`predict` ms/step: median over {p['n_latency']} test episodes × 40 steps of one "
         "`predict(obs, state=state, episode_start=...)` call on one observation. Memory: peak "
-        "resident set (`ru_maxrss`) of the run's own process (one subprocess per run: it "
-        "includes Python, torch and the evaluations; the resident size before the model was "
-        "built is beside it).",
+        "resident set (`ru_maxrss`) of the run's own process (one subprocess per run), when "
+        "`learn` returns (curve evaluations included) and at the end of the run (the final "
+        "evaluations included: batched `predict` on all validation/test states); the resident "
+        "size before the model was built (Python, torch, SB3) is beside it.",
         "* Oracle: `solve_oracle(problem, q0)` (L-BFGS over the piecewise-constant controls, its "
         "default restarts) on all test states; wall time and its gap to the Riccati optimum.",
         f"* PPO: Stable-Baselines3 through `pmp_agents.baselines.train_sb3`, the project's "
@@ -736,7 +738,8 @@ def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: 
         "## Results",
         "",
         "| n | NeuralPMP evals to 1 % (per seed) | default budget: counted evals | gap val / test "
-        "| learn s | predict ms/step | peak RSS MiB (before model) | oracle s | oracle gap to "
+        "| learn s | predict ms/step | peak RSS MiB: after learn / whole run (before model) "
+        "| oracle s | oracle gap to "
         "Riccati | PPO evals to 1 % (cap) | PPO best val gap / final test gap | PPO learn s | "
         "PPO predict ms/step |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -765,7 +768,8 @@ def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: 
                 f"{_fmt_pct(a['default_gap_val'])} / {_fmt_pct(a['default_gap_test'])}",
                 _fmt_f(a["default_learn_s"], ".0f"),
                 _fmt_f(a["predict_ms_per_step"], ".3f"),
-                f"{_fmt_f(a['peak_rss_mib'], '.0f')} ({_fmt_f(a['rss_before_model_mib'], '.0f')})",
+                f"{_fmt_f(a['peak_rss_learn_mib'], '.0f')} / {_fmt_f(a['peak_rss_mib'], '.0f')} "
+                f"({_fmt_f(a['rss_before_model_mib'], '.0f')})",
                 _fmt_f(o.get("oracle_s"), ".1f"),
                 _fmt_pct(o.get("gap_test")) if o else "–",
                 *ppo_cells,
