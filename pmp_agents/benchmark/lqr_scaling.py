@@ -272,15 +272,17 @@ def _run_neuralpmp(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def _ppo_yaml(env_id: str, path: Path) -> dict[str, Any]:
-    """Write a zoo YAML whose ``env_id`` entry is the project's PPO default entry."""
+    """Write a zoo YAML whose entry for ``env_id`` observing ``t/T`` (the zoo's key, e.g.
+    ``LQR-n8-time``) is the project's PPO default entry."""
     import yaml
 
-    from pmp_agents.baselines.zoo import conf_file
+    from pmp_agents.baselines.zoo import conf_file, zoo_env_id
 
     with open(conf_file("ppo")) as fh:
         table = yaml.safe_load(fh)
     entry = dict(table[PPO_SOURCE_ENTRY])
-    path.write_text(yaml.safe_dump({env_id: entry}))
+    key, _ = zoo_env_id(env_id, observe_time=True)
+    path.write_text(yaml.safe_dump({key: entry, env_id: entry}))
     return entry
 
 
