@@ -419,7 +419,7 @@ def run_study(args: argparse.Namespace, log=print) -> dict[str, Any]:
     # 1. NeuralPMP at the default budget, then at multiples of its counted total; every run
     #    records its phase-1 learning curve on one fixed grid (the points its count reaches)
     grid = log_grid(args.curve_start, args.curve_stop, args.curve_per_octave)
-    for n in args.ns:
+    for n in [] if args.skip_neuralpmp else args.ns:
         for seed in args.seeds:
             env_id = f"LQR-n{n}"
             base = {"kind": "neuralpmp", "env_id": env_id, "seed": seed, **common(n)}
@@ -866,6 +866,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--ppo-seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--ppo-cap", type=float, default=1e6, help="PPO cap, f evaluations")
     parser.add_argument("--skip-oracle", action="store_true")
+    parser.add_argument("--skip-neuralpmp", action="store_true")
     parser.add_argument("--out", type=Path, default=Path("runs/lqr_scaling"))
     parser.add_argument("--docs", type=Path, default=None, help="markdown page to write")
     parser.add_argument("--from-json", type=Path, default=None,
