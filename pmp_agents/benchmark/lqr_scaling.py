@@ -585,7 +585,9 @@ def _fmt_int(x) -> str:
 
 
 def _fmt_pct(x) -> str:
-    return "–" if x is None else f"{100 * x:+.2f} %"
+    if x is None:
+        return "–"
+    return f"{100 * x:+.2f} %" if abs(x) >= 5e-5 else f"{100 * x:+.1e} %"
 
 
 def _fmt_f(x, spec=".1f") -> str:
@@ -648,6 +650,25 @@ def plot(summary: dict[str, Any], path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def observations(summary: dict[str, Any]) -> list[str]:
+    """One line per n: NeuralPMP's default gap against 1 % and its best curve point."""
+    out = []
+    for row in summary["rows"]:
+        a = row["neuralpmp"]
+        if not a["seeds"]:
+            out.append(f"* n = {row['n']}: no NeuralPMP run recorded.")
+            continue
+        best = [(r["gap_val"], r["f_evals"], r["multiple"]) for r in a["runs"] if r.get("gap_val")]
+        gap, evals, mult = min(best) if best else (None, None, None)
+        verdict = "reached" if all(h is not None for h in a["evals_to_1pct"]) else "did not reach"
+        out.append(
+            f"* n = {row['n']}: NeuralPMP {verdict} 1 % (default budget: validation gap "
+            f"{_fmt_pct(a['default_gap_val'])}; best end of run {_fmt_pct(gap)} at "
+            f"{_fmt_int(evals)} evaluations)."
+        )
+    return out
 
 
 def curve_table(records: list[dict[str, Any]]) -> list[str]:
@@ -765,7 +786,8 @@ def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: 
             "| "
             + " | ".join([
                 str(row["n"]),
-                _hits(a["evals_to_1pct"]) + (" (errors)" if a["errors"] else ""),
+                (_hits(a["evals_to_1pct"]) if a["seeds"] else "not run")
+                + (" (errors)" if a["errors"] else ""),
                 _fmt_int(a["default_f_evals"]),
                 f"{_fmt_pct(a['default_gap_val'])} / {_fmt_pct(a['default_gap_test'])}",
                 _fmt_f(a["default_learn_s"], ".0f"),
@@ -810,6 +832,8 @@ def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: 
                 f"* {label}: no fit (needs ≥ 2 sizes that reached 1 %); reached: n = {reached}; "
                 f"not reached: n = {missed}."
             )
+    lines += ["", "## Observations (from the records)", ""]
+    lines += observations(s)
     lines += ["", f"![scaling]({figure_rel})", ""]
     text = "\n".join(lines)
     docs.parent.mkdir(parents=True, exist_ok=True)
