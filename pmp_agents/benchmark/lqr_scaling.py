@@ -543,7 +543,8 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
         if oracle:
             row["oracle"] = {k: oracle[0][k] for k in ("oracle_s", "riccati_s", "gap_test")}
         ppo = kinds.get("ppo", [])
-        if ppo:
+        if ppo:  # the largest cap run for this n (its curve contains the smaller caps')
+            ppo = [r for r in ppo if r["cap_f_evals"] == max(x["cap_f_evals"] for x in ppo)]
             ok = [r for r in ppo if "error" not in r]
             best = [min([g for g in r["curve"]["gap"] if g is not None], default=None) for r in ok]
             row["ppo"] = {
