@@ -419,7 +419,8 @@ def run_study(args: argparse.Namespace, log=print) -> dict[str, Any]:
     # 1. NeuralPMP at the default budget, then at multiples of its counted total; every run
     #    records its phase-1 learning curve on one fixed grid (the points its count reaches)
     grid = log_grid(args.curve_start, args.curve_stop, args.curve_per_octave)
-    for n in [] if args.skip_neuralpmp else args.ns:
+    npmp_ns = [n for n in args.ns if args.neuralpmp_max_n is None or n <= args.neuralpmp_max_n]
+    for n in [] if args.skip_neuralpmp else npmp_ns:
         for seed in args.seeds:
             env_id = f"LQR-n{n}"
             base = {"kind": "neuralpmp", "env_id": env_id, "seed": seed, **common(n)}
@@ -442,10 +443,10 @@ def run_study(args: argparse.Namespace, log=print) -> dict[str, Any]:
             if args.quick:
                 job["quick"] = True
             records.append(_execute(job, records_dir, sub, log))
-    # 3. PPO up to the cap
-    for n in args.ppo_ns:
+    # 3. PPO up to the cap (and the extra runs N:CAP at larger caps)
+    extra = [(int(n), int(float(cap))) for n, cap in (x.split(":") for x in args.ppo_extra)]
+    for n, cap in [(n, int(args.ppo_cap)) for n in args.ppo_ns] + extra:
         for seed in args.ppo_seeds:
-            cap = int(args.ppo_cap)
             grid = log_grid(min(args.curve_start, cap), cap, args.curve_per_octave)
             job = {"kind": "ppo", "env_id": f"LQR-n{n}", "seed": seed, "cap_f_evals": cap,
                    "curve_grid": grid, **common(n)}  # fmt: skip
@@ -475,7 +476,8 @@ def protocol(args: argparse.Namespace) -> dict[str, Any]:
         "curve_start": args.curve_start, "curve_stop": args.curve_stop,
         "curve_per_octave": args.curve_per_octave,
         "ppo_ns": list(args.ppo_ns), "ppo_seeds": list(args.ppo_seeds),
-        "ppo_cap_f_evals": int(args.ppo_cap),
+        "ppo_cap_f_evals": int(args.ppo_cap), "ppo_extra": list(args.ppo_extra),
+        "neuralpmp_max_n": args.neuralpmp_max_n,
         "ppo_entry": PPO_SOURCE_ENTRY, "quick": bool(args.quick),
     }  # fmt: skip
 
@@ -724,7 +726,8 @@ def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: 
         + " — fewer at large n because NeuralPMP's closed-loop evaluation (its "
         "`sweep_feedback` controller) costs ≈ 0.03 / 0.13 / 0.28 / 1.1 s per state-episode at "
         "n = 4 / 8 / 16 / 32 on this machine.",
-        f"* NeuralPMP: `NeuralPMP(id, seed=s).learn()` (default budget) and "
+        f"* NeuralPMP (on n ≤ {p.get('neuralpmp_max_n') or max(p['ns'])}): "
+        "`NeuralPMP(id, seed=s).learn()` (default budget) and "
         f"`learn(total_timesteps=k × the default's counted total)` for k in {p['multiples']} "
         f"(on n = {p['multiples_ns'] or 'all'}), training seeds {p['seeds']}. "
         "Evaluations to 1 %: the smallest counted total "
@@ -748,7 +751,9 @@ def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: 
         f"* PPO: Stable-Baselines3 through `pmp_agents.baselines.train_sb3`, the project's "
         f"`{p['ppo_entry']}` entry of `ppo.yml` verbatim (no LQR-n entry exists; not tuned "
         f"for LQR-n), observing (q, t/T) (the optimal feedback is time-varying); seeds "
-        f"{p['ppo_seeds']}; cap {p['ppo_cap_f_evals']:,} counted f evaluations (env steps × "
+        f"{p['ppo_seeds']}; cap {p['ppo_cap_f_evals']:,} counted f evaluations (larger "
+        f"caps, N:CAP: {', '.join(p.get('ppo_extra') or []) or 'none'}; each row's cap is in "
+        "the table) (env steps × "
         "the RK4's 4·substeps evaluations per step). Its learning curve on the validation "
         f"states (from {p['curve_start']:,} to the cap, a factor "
         f"2^(1/{p['curve_per_octave']}) apart) "
@@ -892,6 +897,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--ppo-cap", type=float, default=1e6, help="PPO cap, f evaluations")
     parser.add_argument("--skip-oracle", action="store_true")
     parser.add_argument("--skip-neuralpmp", action="store_true")
+    parser.add_argument(
+        "--neuralpmp-max-n",
+        type=int,
+        default=None,
+        help="NeuralPMP only up to this n (the oracle and PPO: all --ns)",
+    )
+    parser.add_argument(
+        "--ppo-extra",
+        nargs="*",
+        default=[],
+        help="extra PPO runs at a larger cap, N:CAP (e.g. 8:4e6)",
+    )
     parser.add_argument("--out", type=Path, default=Path("runs/lqr_scaling"))
     parser.add_argument("--docs", type=Path, default=None, help="markdown page to write")
     parser.add_argument("--from-json", type=Path, default=None,
