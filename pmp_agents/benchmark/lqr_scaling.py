@@ -606,6 +606,7 @@ def _hits(hits: list) -> str:
 def plot(summary: dict[str, Any], path: Path) -> None:
     """Log–log: evaluations to 1 % against n (with the fits), and learn wall time against n."""
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -635,8 +636,8 @@ def plot(summary: dict[str, Any], path: Path) -> None:
     ax1.grid(True, which="both", alpha=0.3)
     series = (
         ("neuralpmp", "default_learn_s", "NeuralPMP learn() (default budget)", "C0"),
-        ("ppo", "learn_s", "PPO learn (to the cap)", "C1"),
-        ("oracle", "oracle_s", "oracle solve (all test states)", "C2"),
+        ("ppo", "learn_s", "PPO learn (to its cap)", "C1"),
+        ("oracle", "oracle_s", "oracle solve (its test states)", "C2"),
     )
     for algo, key, label, color in series:
         pts = [(r["n"], r[algo][key]) for r in rows if algo in r and r[algo].get(key)]
@@ -649,6 +650,7 @@ def plot(summary: dict[str, Any], path: Path) -> None:
     for ax in (ax1, ax2):
         ns = [r["n"] for r in rows]
         ax.set_xticks(ns, [str(n) for n in ns])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
