@@ -85,7 +85,8 @@ def test_quick_study_writes_records_json_figure_and_page(tmp_path):
     npmp = [r for r in results["records"] if r["kind"] == "neuralpmp"]
     default, larger = sorted(npmp, key=lambda r: r["multiple"])
     assert default["budget"] is None and larger["budget"] == 2 * default["f_evals"]
-    assert larger["f_evals"] >= larger["budget"]  # learn spends (at least) its budget
+    # learn stays within its budget (it stops before an iteration that would exceed it)
+    assert default["f_evals"] < larger["f_evals"] <= larger["budget"]
     for r in npmp:
         assert r["f_evals"] == r["access_counts"]["total"] > 0
         assert r["learn_s"] > 0 and r["predict_ms_per_step"] > 0

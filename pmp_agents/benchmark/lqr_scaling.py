@@ -677,22 +677,35 @@ def observations(summary: dict[str, Any]) -> list[str]:
 
 
 def curve_table(records: list[dict[str, Any]]) -> list[str]:
-    """Markdown: every run's validation gap at each point of its learning curve."""
+    """Markdown: every run's validation gap along its learning curve, each point in the
+    column of the nearest ``8000·2^k`` (PPO's grids end at its cap, so they differ slightly;
+    for PPO only the largest cap per n, whose curve contains the smaller caps')."""
     runs = [r for r in records if r.get("curve") and "error" not in r]
+    caps = {}
+    for r in runs:
+        if r["kind"] == "ppo":
+            caps[r["n"]] = max(caps.get(r["n"], 0), r["cap_f_evals"])
+    runs = [r for r in runs if r["kind"] != "ppo" or r["cap_f_evals"] == caps[r["n"]]]
     if not runs:
         return []
-    grid = sorted({b for r in runs for b in r["curve"]["budget"]})
-    head = "| run | " + " | ".join(f"{b:,}" for b in grid) + " | end of run |"
+    start = min(b for r in runs for b in r["curve"]["budget"])
+
+    def column(budget: int) -> int:
+        return round(math.log2(budget / start))
+
+    cols = sorted({column(b) for r in runs for b in r["curve"]["budget"]})
+    head = "| run | " + " | ".join(f"≈ {start * 2**c:,}" for c in cols) + " | end of run |"
     lines = ["", "### Learning curves: validation gap at counted f evaluations", "",
-             "NeuralPMP: phase 1 as it stands; PPO: its policy at that count.", "",
-             head, "|---|" + "---|" * (len(grid) + 1)]  # fmt: skip
+             "NeuralPMP: phase 1 as it stands; PPO: its policy at that count (columns: the "
+             "nearest power-of-two multiple of the first point).", "",
+             head, "|---|" + "---|" * (len(cols) + 1)]  # fmt: skip
     order = {"neuralpmp": 0, "ppo": 1}
     for r in sorted(runs, key=lambda r: (order[r["kind"]], r["n"], r.get("multiple") or 0)):
-        at = dict(zip(r["curve"]["budget"], r["curve"]["gap"], strict=True))
+        at = {column(b): g for b, g in zip(r["curve"]["budget"], r["curve"]["gap"], strict=True)}
         name = f"{'NeuralPMP' if r['kind'] == 'neuralpmp' else 'PPO'} n={r['n']}"
         if r["kind"] == "neuralpmp":
-            name += " default" if r.get("multiple") == 1 else f" {r['multiple']}×"
-        cells = ["" if b not in at else _fmt_pct(at[b]) for b in grid]
+            name += " default" if r.get("multiple") == 1 else f" {r['multiple']:g}×"
+        cells = ["" if c not in at else _fmt_pct(at[c]) for c in cols]
         end = f"{_fmt_pct(r['gap_val'])} at {r['f_evals']:,}"
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {end} |")
     return lines
@@ -813,7 +826,7 @@ def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: 
               "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for row in s["rows"]:
         for r in row["neuralpmp"]["runs"]:
-            budget = "default" if r["multiple"] == 1 else f"{r['multiple']}× default"
+            budget = "default" if r["multiple"] == 1 else f"{r['multiple']:g}× default"
             if r.get("error"):
                 lines.append(f"| {row['n']} | {r['seed']} | {budget} | failed: {r['error'][:200]} "
                              "| | | | |")  # fmt: skip
