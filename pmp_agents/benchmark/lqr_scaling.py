@@ -756,7 +756,9 @@ def render_page(results: dict[str, Any], docs: Path, json_rel: str, figure_rel: 
         "(`evals_to_1pct_end_of_run`). The resolution is the grid's.",
         f"* `learn` s: wall time of `learn()` at the default budget, curve evaluations excluded. "
         f"`predict` ms/step: median over {p['n_latency']} test episodes × 40 steps of one "
-        "`predict(obs, state=state, episode_start=...)` call on one observation. Memory: peak "
+        "`predict(obs, state=state, episode_start=...)` call on one observation — the median "
+        "leaves out NeuralPMP's first call of an episode, which plans the whole episode (its "
+        "sweep) and costs hundreds of times more at n ≥ 8 (not in the records). Memory: peak "
         "resident set (`ru_maxrss`) of the run's own process (one subprocess per run), when "
         "`learn` returns (curve evaluations included) and at the end of the run (the final "
         "evaluations included: batched `predict` on all validation/test states); the resident "
