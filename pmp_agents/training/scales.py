@@ -79,6 +79,8 @@ def fit_scales(
     :param policy: the :class:`~pmp_agents.policies.HamiltonianPolicy`.
     :param generator: draws the states (reproducible with the model's seed).
     :param batch_size: the model's batch size: at most that many (and 16) rollout states.
+    :return: the control span ``[m]`` (:func:`control_span`), also stored in
+        ``policy.control_span``.
     """
     n = access.state_dim
     pick = torch.randperm(pool.shape[0], generator=generator)[: min(_ROLLOUT_STATES, batch_size)]
