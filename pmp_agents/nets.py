@@ -354,13 +354,19 @@ class ControlAffineHamiltonianNet(_Scaled):
             )
         return self._declared_l0(q).to(q.dtype)
 
-    def _heads(
-        self, out: torch.Tensor, q: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _dynamics_heads(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(a [B, n], B [B, n, m])`` from the MLP output."""
         n, m = self.state_dim, self.control_dim
         a = out[:, :n] * self.drift_scale
         b_mat = out[:, n : n + n * m].reshape(-1, n, m) * self.input_scale[:, None]
-        l0 = self._l0(q) if self.declared_cost else out[:, n + n * m] * self.cost_scale
+        return a, b_mat
+
+    def _heads(
+        self, out: torch.Tensor, q: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        a, b_mat = self._dynamics_heads(out)
+        n_out = self.state_dim * (1 + self.control_dim)
+        l0 = self._l0(q) if self.declared_cost else out[:, n_out] * self.cost_scale
         return a, b_mat, l0
 
     def parts(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -402,9 +408,7 @@ class ControlAffineHamiltonianNet(_Scaled):
         out = torch.nn.functional.linear(z, linears[-1].weight, linears[-1].bias)
         if self.skip is not None:
             out = out + self.skip((q - self.q_shift) / self.skip_scale)
-        n_out = n + n * m
-        a = out[:, :n] * self.drift_scale
-        b_mat = out[:, n:n_out].reshape(-1, n, m) * self.input_scale[:, None]
+        a, b_mat = self._dynamics_heads(out)
         b = torch.einsum("bnm,bn->bm", b_mat, p)
         u = self._control(b)
         h_p = a + torch.einsum("bnm,bm->bn", b_mat, u)
