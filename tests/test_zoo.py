@@ -15,13 +15,15 @@ from rl_zoo3.utils import ALGOS
 
 from pmp_agents.baselines import conf_file, load_sb3, train_sb3, zoo_env_id
 from pmp_agents.baselines.__main__ import build_parser, main
-from pmp_agents.envs import VARIANT_IDS, get_problem
+from pmp_agents.envs import ENV_IDS, VARIANT_IDS, get_problem
 from pmp_agents.evaluation import rollout_model
 from tests.test_neural_pmp import TINY
 
 #: the ids with tuned entries: the paper's envs and their variants (the issue-12 ids are untuned)
 PAPER_IDS = ("Pendulum-cont", "CartPole-cont", "MountainCar-cont", "LQR-uneven")
 ALL_IDS = [*PAPER_IDS, *(v for v, (base, _) in VARIANT_IDS.items() if base in PAPER_IDS)]
+#: every registered id and variant: PPO and SAC have an entry for each (NeuralPMP: the paper's)
+REGISTERED_IDS = [*ENV_IDS, *VARIANT_IDS]
 TINY_PPO = {"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 2}
 TINY_SAC = {"learning_starts": 50, "batch_size": 32}
 TINY_NEURALPMP = {k: v for k, v in TINY.items() if k != "seed"}
@@ -49,7 +51,7 @@ def test_yaml_has_an_entry_per_id_read_by_the_zoo(algo, tmp_path):
     with open(conf_file(algo)) as fh:
         table = yaml.safe_load(fh)
     # NeuralPMP needs a quadratic control weight: LQR-uneven (r = 0) is DiscretePMP's
-    ids = [i for i in ALL_IDS if algo != "neuralpmp" or not i.startswith("LQR")]
+    ids = REGISTERED_IDS if algo != "neuralpmp" else [i for i in ALL_IDS if "LQR" not in i]
     assert set(table) == set(ids)
     for env_id in ids:
         params = _zoo_entry(algo, env_id, tmp_path)

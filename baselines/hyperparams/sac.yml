@@ -70,3 +70,29 @@ CartPole-cont-time: *cartpole
 MountainCar-cont-time: *mountaincar
 LQR-uneven-time: *lqr
 MountainCar-cont-T200-time: *mountaincar_t200
+
+# The ids of the generality issue: NOT TUNED. They take Pendulum-cont's settings (20k env
+# steps) and MountainCarLong-cont the long MountainCar's (it is that problem as its own id);
+# the benchmark reports what these settings give, nothing was chosen on these envs.
+MountainCarLong-cont: *mountaincar_t200
+MountainCarLong-cont-time: *mountaincar_t200
+CartPoleSwingUp-cont: *pendulum
+CartPoleSwingUp-cont-time: *pendulum
+Acrobot-cont: *pendulum
+Acrobot-cont-time: *pendulum
+Quadrotor2D-cont: *pendulum
+Quadrotor2D-cont-time: *pendulum
+DoubleIntegrator-cont: *pendulum
+DoubleIntegrator-cont-time: *pendulum
+LQR-n2: *pendulum
+LQR-n2-time: *pendulum
+LQR-n4: *pendulum
+LQR-n4-time: *pendulum
+LQR-n8: *pendulum
+LQR-n8-time: *pendulum
+LQR-n16: *pendulum
+LQR-n16-time: *pendulum
+LQR-n32: *pendulum
+LQR-n32-time: *pendulum
+LQR-n64: *pendulum
+LQR-n64-time: *pendulum
