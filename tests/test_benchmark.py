@@ -15,7 +15,7 @@ import torch
 from pmp_agents.benchmark import config as bconfig
 from pmp_agents.benchmark import learners as blearners
 from pmp_agents.benchmark import run as brun
-from pmp_agents.benchmark.__main__ import main
+from pmp_agents.benchmark.__main__ import build_parser, main
 from pmp_agents.benchmark.config import BenchmarkConfig, EnvSpec, ModelSpec, parse_models
 from pmp_agents.benchmark.grid import run_benchmark
 from pmp_agents.benchmark.report import render_markdown
@@ -381,3 +381,8 @@ def test_row_progress_lines_with_an_eta():
     model.learn(640, callback=RowProgress(lines.append, "ppo"))
     assert 9 <= len(lines) <= 11 and all("ETA" in line for line in lines), lines
     assert lines[-1].startswith("ppo: 100% of 640 timesteps")
+
+
+def test_quick_help_lists_the_values_it_sets():
+    text = build_parser().format_help()
+    assert "<function" not in text and "seeds=[0]" in text.replace("\n", " ").replace("  ", " ")

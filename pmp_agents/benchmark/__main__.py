@@ -131,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--quick",
         action="store_true",
         help="smoke configuration (< 2 min): "
-        + ", ".join(f"{k}={v}" for k, v in QUICK_SETTINGS.items())
+        + ", ".join(f"{k}={v() if callable(v) else v}" for k, v in QUICK_SETTINGS.items())
         + " unless given explicitly.",
     )
     p.add_argument("--out", default="results", help="output folder (default ./results).")
