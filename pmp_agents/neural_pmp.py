@@ -478,8 +478,9 @@ class NeuralPMP(BaseAlgorithm):
             else 0
         )
         evals = iterations // self.config.eval_interval + 1
-        per_iter = self._forward_trainer().iteration_cost()
-        return fixed + iterations * per_iter + evals * self._evaluation_cost()
+        trainer, start = self._forward_trainer(), self._iterations["forward"]
+        loop = sum(trainer.iteration_cost(it) for it in range(start, start + iterations))
+        return fixed + loop + evals * self._evaluation_cost()
 
     def _forward_trainer(self) -> ForwardTrainer:
         if self._forward is None:
@@ -487,8 +488,14 @@ class NeuralPMP(BaseAlgorithm):
                 self.config, self.policy, self._access, self._pool,
                 self.logger.record_mean if hasattr(self, "_logger") else (lambda k, v: None),
                 self._check_finite("forward"),
+                self._plan_nodes if self.config.plan_queries > 0 else None,
             )  # fmt: skip
         return self._forward
+
+    def _plan_nodes(self, q0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(q̂, p̂) [B, N, n]``: the acting sweep's planned extremals from ``q0``."""
+        q_hat, p_hat, _, _ = self.plan_extremal(q0)
+        return q_hat, p_hat
 
     def _learn(self, total_timesteps, callback, log_interval, tb_log_name, reset, bar, phase):
         if phase not in _PHASES:
@@ -547,12 +554,12 @@ class NeuralPMP(BaseAlgorithm):
             gen = torch.Generator().manual_seed(self.seed or 0)
             fit_scales(self._access, self._pool, pol, gen, cfg.batch_size)
             keep_going = advance_timesteps(self, callback, self._counts.total - before)
-        reserve, per_iter = self._evaluation_cost(), trainer.iteration_cost()
+        reserve = self._evaluation_cost()
         done, evaluated_last = 0, False
         while keep_going:
             if iterations is not None and done >= iterations:
                 break
-            upcoming = per_iter + reserve * (
+            upcoming = trainer.iteration_cost(self._iterations["forward"]) + reserve * (
                 (self._iterations["forward"] + 1) % cfg.eval_interval == 0
             )
             if (

@@ -113,3 +113,47 @@ def test_declared_state_cost_is_the_state_part_of_l_even_when_the_box_excludes_z
     for net in (model.policy.hamiltonian, model.policy.decoder_hamiltonian):
         assert net.declared_cost
         torch.testing.assert_close(net.parts(q)[2], (q * q).sum(1))
+
+
+# ---------------------------------------------------------------- exploration options
+_TINY_PLAN = dict(
+    seed=0, forward_iterations=6, backward_iterations=0, warmup_iterations=2, search_interval=2,
+    n_train_states=32, batch_size=4, local_samples=4, n_validation_states=4, eval_interval=3,
+    gradient_steps=1, act_sweep_iterations=3,
+)  # fmt: skip
+
+
+def test_plan_queries_store_the_true_f_at_the_planned_nodes_and_are_counted():
+    pb = get_problem("Pendulum-cont")
+    model = NeuralPMP(ControlEnv(pb), plan_queries=3, **_TINY_PLAN)
+    estimate = model._forward_estimate(6)
+    model.learn(phase="forward")
+    assert model.num_timesteps == model.access_counts["total"] <= estimate
+    mem = model._forward.data.local
+    planned = mem.column("anchor")[:, 0] < -0.5
+    local_rows = 2 * 4 * 6  # push_local: 2 queries per local sample, every iteration
+    # rounds at iterations 2 and 4 (after the warm-up, every 2): ≤ 3 plans of N nodes each
+    assert 0 < int(planned.sum()) == len(mem) - local_rows <= 2 * 3 * pb.num_steps
+    q, u, f = mem.column("q")[planned], mem.column("u")[planned], mem.column("f")[planned]
+    torch.testing.assert_close(f, pb.dynamics(q, u))
+    assert (u.abs() <= float(pb._high_np[0]) + 1e-9).all()  # controls within the box
+    off = NeuralPMP(ControlEnv(pb), **_TINY_PLAN).learn(phase="forward")
+    assert model.num_timesteps - off.num_timesteps == int(planned.sum())
+
+
+def test_goal_states_minimise_the_declared_terminal_cost_without_asking_f():
+    pb = get_problem("CartPoleSwingUp-cont")
+    model = NeuralPMP(ControlEnv(pb), goal_fraction=0.5, **_TINY_PLAN)
+    trainer = model._forward_trainer()
+    before = model.access_counts["total"]
+    goals = trainer._goals()
+    assert model.access_counts["total"] == before
+    assert goals.shape == model._pool.shape
+    assert float(pb.terminal_cost(goals).max()) < 1e-8
+    assert float(pb.terminal_cost(model._pool).min()) > 1.0  # the pool hangs, the goal is up
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan")])
+def test_goal_fraction_outside_the_unit_interval_is_refused(bad):
+    with pytest.raises(ValueError, match="goal_fraction must be in"):
+        NeuralPMP("Pendulum-cont", goal_fraction=bad)

@@ -7,7 +7,8 @@ One :meth:`ForwardTrainer.iteration`:
 2. data flows of the learned ``h_θ`` from train states (``P_φ(q0)``, with exploration noise,
    and the searched costates) and local samples around the train states; their tuples are
    queried from the true system through the counted access layer
-   (:class:`~pmp_agents.training.tuples.TupleData`);
+   (:class:`~pmp_agents.training.tuples.TupleData`); with ``plan_queries``, at every cost
+   search also the nodes of the acting sweep's planned extremals from train states;
 3. the ``P_φ`` step: the paper's α1 prior and α2 terminal condition through the flow of the
    frozen ``h_θ`` (or jointly, ``joint=True``), and ours' distillation of the searched table;
 4. ``gradient_steps`` steps of ``h_θ`` on the replay (β1 value matching, dynamics fit, ...).
@@ -41,6 +42,8 @@ class ForwardTrainer:
     :param pool: the fixed train states ``[P, n]``.
     :param record: ``record(key, value)`` for the ``train/`` scalars.
     :param check_finite: ``check_finite(name, tensor)`` raises on nan/inf.
+    :param planner: ``planner(q0 [B, n]) -> (q̂, p̂) [B, N, n]``, the planned extremals of
+        the current model (needed when ``cfg.plan_queries > 0``).
     """
 
     def __init__(
@@ -51,8 +54,12 @@ class ForwardTrainer:
         pool: torch.Tensor,
         record: Callable[[str, float], None],
         check_finite: Callable[[str, torch.Tensor], None],
+        planner: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> None:
+        if cfg.plan_queries > 0 and planner is None:
+            raise ValueError("plan_queries > 0 needs a planner (the model's acting sweep).")
         self.cfg, self.policy, self.access, self.pool = cfg, policy, access, pool
+        self.planner = planner
         self.record, self.check_finite = record, check_finite
         self.grid = torch.as_tensor(access.time_grid, dtype=torch.float64)
         self.data = TupleData(cfg, policy, access)
@@ -173,28 +180,71 @@ class ForwardTrainer:
         q0 = self.pool[torch.randint(0, self.pool.shape[0], (cfg.batch_size,))]
         in_warmup = it < cfg.warmup_iterations
         need_graph = cfg.alpha2 > 0 or cfg.joint
-        if self.search is not None and not in_warmup:
-            if (it - cfg.warmup_iterations) % cfg.search_interval == 0:
+        if self._search_round(it):
+            if self.search is not None:
                 self.search.run(
                     self.policy.adjoint,
                     self.cost_of(self.policy.hamiltonian),
                     self.policy.hamiltonian.p_scale,
                 )
+            if cfg.plan_queries > 0:
+                pick = torch.randint(0, self.pool.shape[0], (cfg.plan_queries,))
+                q_plan, p_plan = self.planner(self.pool[pick])
+                self.record("train/plan_nodes", float(self.data.push_plan(q_plan, p_plan)))
         table = self.search.batch(cfg.batch_size) if self.search is not None else None
         clean = None
         if cfg.exploration_noise > 0:
             clean = self._data_flows(q0, table, need_graph, in_warmup)
         if cfg.local_samples > 0 and self.data.structured:
             spread = self.pool.std(0)
-            pick = self.pool[torch.randint(0, self.pool.shape[0], (cfg.local_samples,))]
+            idx = torch.randint(0, self.pool.shape[0], (cfg.local_samples,))
+            pick = self.pool[idx]
+            if cfg.goal_fraction > 0:
+                goal = self._goals()[idx]
+                toward = (torch.rand(pick.shape[0], 1) < cfg.goal_fraction).to(pick.dtype)
+                lam = toward * torch.rand(pick.shape[0], 1, dtype=pick.dtype)
+                pick = pick + lam * (goal - pick)
             self.data.push_local(pick + _LOCAL_SPREAD * spread * torch.randn_like(pick))
         if not in_warmup:
             self._adjoint_step(q0, table, clean, need_graph)
         if not cfg.joint:
             self._hamiltonian_steps()
 
-    def iteration_cost(self) -> int:
-        """Counted evaluations of one iteration at most (after the warm-up)."""
+    def _goals(self) -> torch.Tensor:
+        """``[P, n]``: a minimiser of the declared ``g`` descended from each train state
+        (L-BFGS on the user's formula; no ``f`` is evaluated)."""
+        if getattr(self, "_goal_cache", None) is None:
+            q = self.pool.detach().clone().requires_grad_(True)
+            opt = torch.optim.LBFGS([q], max_iter=200, line_search_fn="strong_wolfe")
+
+            def closure():
+                opt.zero_grad()
+                loss = self.access.terminal_cost(q).sum()
+                loss.backward()
+                return loss
+
+            opt.step(closure)
+            self._goal_cache = q.detach()
+        return self._goal_cache
+
+    def _search_round(self, it: int) -> bool:
+        """Whether iteration ``it`` starts with a cost search (and the plan queries)."""
+        cfg = self.cfg
+        return (
+            it >= cfg.warmup_iterations and (it - cfg.warmup_iterations) % cfg.search_interval == 0
+        )
+
+    def plan_cost(self) -> int:
+        """Counted evaluations of one round of plan queries at most."""
+        return self.cfg.plan_queries * self.access.num_steps
+
+    def iteration_cost(self, it: int | None = None) -> int:
+        """Counted evaluations of iteration ``it`` at most (None: an iteration after the
+        warm-up that is not a search round)."""
+        extra = self.plan_cost() if it is not None and self._search_round(it) else 0
+        return self._flow_cost() + extra
+
+    def _flow_cost(self) -> int:
         cfg, acc = self.cfg, self.access
         nodes = acc.num_steps + 1
         per_flow = min(cfg.nodes_per_flow, nodes) if cfg.nodes_per_flow else nodes

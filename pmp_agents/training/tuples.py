@@ -24,6 +24,10 @@ __all__ = ["TupleData"]
 
 _REPLAY_BOUND = 3.0  # bounded replay: states within this many q scales ...
 _COSTATE_BOUND = 6.0  # ... and costates within this many p scales (ours)
+_PLAN_BOUND = 30.0  # plan nodes are queried out to this many q scales
+#: the local memory's ``anchor`` column: 1 at the box centre (its spread scales the fit),
+#: 0 at a random control, -1 at a planned node
+_PLAN_ROW = -1.0
 
 
 def _floor(x: torch.Tensor) -> torch.Tensor:
@@ -124,6 +128,25 @@ class TupleData:
         f = self.access.dynamics(qq, uu)
         l_val = self.access.running_cost(qq, uu).detach()
         return self.local.push(q=qq, u=uu, f=f, l=l_val, anchor=anchor)
+
+    def push_plan(self, q: torch.Tensor, p: torch.Tensor) -> int:
+        """Query ``f`` at planned extremal nodes ``q, p [B, K, n]`` with the planned control
+        (the acting net's minimiser) into the local memory (1 evaluation per node); nodes
+        that are non-finite or beyond ``_PLAN_BOUND`` q scales are skipped. Return the number
+        stored."""
+        q, p = q.detach().reshape(-1, q.shape[-1]), p.detach().reshape(-1, p.shape[-1])
+        h = self.policy.hamiltonian
+        ok = torch.isfinite(q).all(-1) & torch.isfinite(p).all(-1)
+        ok &= (((q - h.q_shift) / h.q_scale).abs() < _PLAN_BOUND).all(-1)
+        q, p = q[ok], p[ok]
+        if q.shape[0] == 0:
+            return 0
+        with torch.no_grad():
+            u = self.policy.control(q, p, self.policy.acting_hamiltonian)
+        f = self.access.dynamics(q, u)
+        l_val = self.access.running_cost(q, u).detach()
+        anchor = torch.full((q.shape[0],), _PLAN_ROW, dtype=q.dtype)
+        return self.local.push(q=q, u=u, f=f, l=l_val, anchor=anchor)
 
     # ------------------------------------------------------------------ losses
     def _scales(self) -> dict[str, torch.Tensor]:
