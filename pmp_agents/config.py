@@ -69,10 +69,6 @@ class NeuralPMPConfig:
         the current ``h_θ``) are queried at every cost search: ``f`` at each plan node and
         its planned control, fitted like the local samples (0: off). The planner's
         trajectories are where an optimistic model is wrong.
-    :param goal_fraction: share of the local samples drawn on the way from their train state
-        to a minimiser of the declared ``g`` (a uniform point of the segment, then the usual
-        spread; 0: all around the train states). For tasks whose extremals leave the start
-        region (swing-ups).
     :param keep_best: keep the phase-1 checkpoint with the lowest true-dynamics J on the
         validation states (their rollouts are counted).
     :param n_validation_states: validation states (test distribution, the learner's own seed).
@@ -121,7 +117,6 @@ class NeuralPMPConfig:
     local_samples: int = 32
     local_dynamics_fit: float = 1000.0
     plan_queries: int = 0
-    goal_fraction: float = 0.0
     keep_best: bool = True
     n_validation_states: int = 32
     eval_interval: int = 100
@@ -198,8 +193,6 @@ class NeuralPMPConfig:
             raise ValueError(
                 f"exploration_noise must be >= 0; received {self.exploration_noise!r}."
             )
-        if not (math.isfinite(self.goal_fraction) and 0.0 <= self.goal_fraction <= 1.0):
-            raise ValueError(f"goal_fraction must be in [0, 1]; received {self.goal_fraction!r}.")
         lr = self.hamiltonian_learning_rate
         if lr is not None and not (math.isfinite(lr) and lr > 0):
             raise ValueError(f"hamiltonian_learning_rate must be > 0 or None; received {lr!r}.")

@@ -139,21 +139,3 @@ def test_plan_queries_store_the_true_f_at_the_planned_nodes_and_are_counted():
     assert (u.abs() <= float(pb._high_np[0]) + 1e-9).all()  # controls within the box
     off = NeuralPMP(ControlEnv(pb), **_TINY_PLAN).learn(phase="forward")
     assert model.num_timesteps - off.num_timesteps == int(planned.sum())
-
-
-def test_goal_states_minimise_the_declared_terminal_cost_without_asking_f():
-    pb = get_problem("CartPoleSwingUp-cont")
-    model = NeuralPMP(ControlEnv(pb), goal_fraction=0.5, **_TINY_PLAN)
-    trainer = model._forward_trainer()
-    before = model.access_counts["total"]
-    goals = trainer._goals()
-    assert model.access_counts["total"] == before
-    assert goals.shape == model._pool.shape
-    assert float(pb.terminal_cost(goals).max()) < 1e-8
-    assert float(pb.terminal_cost(model._pool).min()) > 1.0  # the pool hangs, the goal is up
-
-
-@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan")])
-def test_goal_fraction_outside_the_unit_interval_is_refused(bad):
-    with pytest.raises(ValueError, match="goal_fraction must be in"):
-        NeuralPMP("Pendulum-cont", goal_fraction=bad)

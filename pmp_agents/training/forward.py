@@ -197,35 +197,12 @@ class ForwardTrainer:
             clean = self._data_flows(q0, table, need_graph, in_warmup)
         if cfg.local_samples > 0 and self.data.structured:
             spread = self.pool.std(0)
-            idx = torch.randint(0, self.pool.shape[0], (cfg.local_samples,))
-            pick = self.pool[idx]
-            if cfg.goal_fraction > 0:
-                goal = self._goals()[idx]
-                toward = (torch.rand(pick.shape[0], 1) < cfg.goal_fraction).to(pick.dtype)
-                lam = toward * torch.rand(pick.shape[0], 1, dtype=pick.dtype)
-                pick = pick + lam * (goal - pick)
+            pick = self.pool[torch.randint(0, self.pool.shape[0], (cfg.local_samples,))]
             self.data.push_local(pick + _LOCAL_SPREAD * spread * torch.randn_like(pick))
         if not in_warmup:
             self._adjoint_step(q0, table, clean, need_graph)
         if not cfg.joint:
             self._hamiltonian_steps()
-
-    def _goals(self) -> torch.Tensor:
-        """``[P, n]``: a minimiser of the declared ``g`` descended from each train state
-        (L-BFGS on the user's formula; no ``f`` is evaluated)."""
-        if getattr(self, "_goal_cache", None) is None:
-            q = self.pool.detach().clone().requires_grad_(True)
-            opt = torch.optim.LBFGS([q], max_iter=200, line_search_fn="strong_wolfe")
-
-            def closure():
-                opt.zero_grad()
-                loss = self.access.terminal_cost(q).sum()
-                loss.backward()
-                return loss
-
-            opt.step(closure)
-            self._goal_cache = q.detach()
-        return self._goal_cache
 
     def _search_round(self, it: int) -> bool:
         """Whether iteration ``it`` starts with a cost search (and the plan queries)."""
