@@ -6,7 +6,11 @@ import pytest
 
 pytest.importorskip("rliable")
 
-from pmp_agents.benchmark.aggregate import rliable_aggregates, score_matrices  # noqa: E402
+from pmp_agents.benchmark.aggregate import (  # noqa: E402
+    budget_to_gap,
+    rliable_aggregates,
+    score_matrices,
+)
 from pmp_agents.benchmark.config import BenchmarkConfig, EnvSpec  # noqa: E402
 from pmp_agents.benchmark.results import BenchmarkResults, EnvResult, RowResult  # noqa: E402
 from pmp_agents.benchmark.stats import summarize  # noqa: E402
@@ -80,3 +84,36 @@ def test_normalised_scores_of_a_results_object():
     np.testing.assert_allclose(scores["ppo"], [[0.75], [0.5]])  # (5 − J) / (5 − 1)
     np.testing.assert_allclose(scores["neuralpmp"], [[0.875]])
     assert not left_out
+
+
+def _curve_row(key, seed, js, final_j, final_evals, budgets=(10, 20, 40)):
+    row = _row(key, final_j, seed=seed)
+    row.curve = {"budget": list(budgets), "J": list(js), "wall_time_s": [1.0] * len(js)}
+    row.extra["J_curve_states"] = final_j
+    row.f_evals, row.train_time_s = final_evals, 9.0
+    return row
+
+
+def test_budget_to_gap_reads_the_iqm_of_the_seeds_curves_and_the_final_model():
+    oracle = _row("oracle", 1.0)
+    oracle.extra["J_curve_states"] = 1.0
+    rows = [oracle, _row("zero", 3.0)]
+    # gaps per seed at 10 / 20 / 40 evaluations, then the final model at 50-55
+    fast = [(1.5, 1.005, 1.001), (1.4, 1.008, 1.002), (1.6, 1.02, 1.003), (1.3, 1.009, 1.0)]
+    for seed, js in enumerate(fast):
+        rows.append(_curve_row("neuralpmp", seed, js, 1.0, 50 + seed))
+    for seed in range(4):  # never within 1 %; its final model (at 100) is its best
+        rows.append(_curve_row("ppo", seed, (2.0, 1.5, 1.2), 1.1 + 0.01 * seed, 100))
+    res = BenchmarkResults(BenchmarkConfig(), {}, {}, {}, [_env("Pendulum-cont", rows)], 0.0, "")
+    out = budget_to_gap(res, reps=200)["Pendulum-cont"]
+    npmp, ppo = out["neuralpmp"], out["ppo"]
+    # IQM of 4 seeds = mean of the middle two: at 20, gaps 0.5, 0.8, 2, 0.9 % -> 0.85 %
+    assert npmp["budget"] == 20 and npmp["seeds"] == 4
+    sure, possible = npmp["budget_ci"]
+    assert possible <= 20 <= sure
+    assert ppo["budget"] is None and ppo["budget_ci"] == [None, None]
+    assert ppo["best"]["budget"] == 100  # the final point past the grid
+    assert ppo["best"]["iqm"] == pytest.approx(0.115)  # middle two of 10, 11, 12, 13 %
+    lo, hi = ppo["best"]["ci"]
+    assert lo <= 0.115 <= hi
+    assert budget_to_gap(res, reps=200) == budget_to_gap(res, reps=200)  # seeded

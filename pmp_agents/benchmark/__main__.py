@@ -245,6 +245,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from pathlib import Path
 
         results = load_results(args.from_json)
+        if "budget_to_gap" not in (results.aggregates or {}):  # written before it existed
+            from pmp_agents.benchmark.aggregate import aggregate_results
+
+            results.aggregates = aggregate_results(results, seed=results.config.stats_seed)
         out = Path(args.out) if "--out" in argv_list else Path(args.from_json).parent
         paths = write_outputs(results, out, docs=args.docs, tensorboard=False)
         for name, path in paths.items():

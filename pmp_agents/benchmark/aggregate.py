@@ -16,6 +16,11 @@ stratified-bootstrap CIs (``library.get_interval_estimates``), performance profi
 (``metrics.probability_of_improvement``) of NeuralPMP over each RL row. The bootstrap is
 seeded: rliable 1.2 resamples with numpy's global generator, so :func:`rliable_aggregates`
 seeds it for the call (and restores its state afterwards).
+
+:func:`budget_to_gap`: per env and learner, the first budget of the shared curve grid at
+which the IQM over seeds of the gap to the oracle (``J/J* − 1`` on the curve states) is at
+most 1 %, with the budgets at which the bootstrap CI's upper and lower ends get there (the
+IQM and its CI from rliable, one task).
 """
 
 from __future__ import annotations
@@ -27,7 +32,9 @@ import numpy as np
 
 from pmp_agents.benchmark.results import BenchmarkResults, RowResult, jsonable
 
-__all__ = ["RL_KEYS", "aggregate_results", "rliable_aggregates", "score_matrices"]
+__all__ = [
+    "RL_KEYS", "aggregate_results", "budget_to_gap", "rliable_aggregates", "score_matrices",
+]  # fmt: skip
 
 #: the RL rows NeuralPMP is compared with (probability of improvement)
 RL_KEYS = ("ppo", "ppo_time", "sac", "sac_time")
@@ -169,13 +176,104 @@ def _rliable_aggregates(scores, seed, reps, taus, pairs, level) -> dict[str, Any
     return out
 
 
+def _crossing(
+    budgets: np.ndarray, gap: np.ndarray, threshold: float, seed: int, reps: int, level: float
+) -> dict[str, Any] | None:
+    """One learner's entry of :func:`budget_to_gap` (``gap [seeds, P]`` on ``budgets [P]``)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    full = ~np.isnan(gap).any(0)
+    budgets = budgets[full]
+    if budgets.size == 0:
+        return None
+    cols = {f"{i}": gap[:, [i]] for i in np.flatnonzero(full)}
+    point, ci = rly.get_interval_estimates(
+        cols,
+        metrics.aggregate_iqm,
+        reps=reps,
+        confidence_interval_size=level,
+        random_state=np.random.RandomState(seed),
+    )
+    iqm = np.array([float(np.squeeze(point[k])) for k in cols])
+    lo = np.array([float(np.ravel(ci[k])[0]) for k in cols])
+    hi = np.array([float(np.ravel(ci[k])[1]) for k in cols])
+
+    def first(mask: np.ndarray) -> int | None:
+        idx = np.flatnonzero(mask)
+        return int(budgets[idx[0]]) if idx.size else None
+
+    b = int(np.argmin(iqm))
+    return {
+        "seeds": int(gap.shape[0]),
+        "budget": first(iqm <= threshold),
+        "budget_ci": [first(hi <= threshold), first(lo <= threshold)],
+        "best": {
+            "budget": int(budgets[b]),
+            "iqm": float(iqm[b]),
+            "ci": [float(lo[b]), float(hi[b])],
+        },
+    }
+
+
+def budget_to_gap(
+    results: BenchmarkResults,
+    threshold: float = 0.01,
+    seed: int = 0,
+    reps: int = 2000,
+    level: float = 0.95,
+) -> dict[str, dict[str, Any]]:
+    """``{env: {learner: {...}}}``: where the IQM over seeds of a learner's curve gap first
+    reaches ``threshold``.
+
+    Per learner and curve budget reached by every seed, the IQM of the seeds' gaps and its
+    stratified-bootstrap CI (rliable, one task). ``budget``: the first budget with IQM
+    ``<= threshold`` (None: never on the learner's curve); ``budget_ci``: the first budgets
+    at which the CI's upper end and its lower end are ``<= threshold`` (``[sure, possible]``;
+    None where never); ``best``: the budget of the lowest IQM and that IQM with its CI.
+    """
+    from pmp_agents.benchmark.plots import curve_series
+
+    out: dict[str, dict[str, Any]] = {}
+    state = np.random.get_state()  # noqa: NPY002  (rliable's bootstrap: the global one)
+    np.random.seed(seed)  # noqa: NPY002
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            for env in results.envs:
+                if next((r for r in env.rows if r.key == "oracle" and r.ok), None) is None:
+                    continue
+                per = {}
+                for key, series in curve_series(env).items():
+                    entry = _crossing(series["budget"], series["gap"], threshold, seed, reps, level)
+                    if entry is not None:
+                        per[key] = entry
+                if per:
+                    out[env.key] = per
+    finally:
+        np.random.set_state(state)  # noqa: NPY002
+    return out
+
+
 def aggregate_results(
     results: BenchmarkResults, seed: int = 0, reps: int = 2000
 ) -> dict[str, Any] | None:
     """The ``aggregates`` block of ``results.json`` (None when no env has a score)."""
     scores, kept, excluded, left_out = score_matrices(results)
+    crossing = {
+        "threshold": 0.01,
+        "metric": "IQM over seeds of J/J* - 1 on the curve states (rliable, 95% CI)",
+        "envs": budget_to_gap(results, seed=seed, reps=reps),
+    }
     if not scores:
-        return {"envs": kept, "excluded_envs": excluded, "excluded_learners": left_out}
+        return jsonable(
+            {
+                "envs": kept,
+                "excluded_envs": excluded,
+                "excluded_learners": left_out,
+                "budget_to_gap": crossing,
+            }
+        )
     nets = [k for k in ("neuralpmp", "neuralpmp_paper") if k in scores]
     pairs = [(x, y) for x in nets for y in RL_KEYS if y in scores]
     agg = rliable_aggregates(scores, seed=seed, reps=reps, pairs=pairs)
@@ -194,5 +292,6 @@ def aggregate_results(
                 "seed": seed,
             },
             **agg,
+            "budget_to_gap": crossing,
         }
     )

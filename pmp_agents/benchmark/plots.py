@@ -170,9 +170,27 @@ def _oracle_curve_J(env: EnvResult) -> float | None:
     return None if oracle is None else oracle.extra.get("J_curve_states")
 
 
+def _with_final_point(rows: list[RowResult]) -> list[tuple[list, list, list]]:
+    """Each row's curve ``(budgets, J, wall)`` and, when every row has it and it lies past
+    the grid, its final model on the curve states (``J_curve_states``) at the seeds' largest
+    trained budget: the curve grid alone misses a learner whose budget ends between two of
+    its points (PPO's 1.6 M between 0.96 M and 1.7 M)."""
+    series = [
+        (list(r.curve["budget"]), list(r.curve["J"]), list(r.curve["wall_time_s"])) for r in rows
+    ]
+    finals = [(r.extra.get("J_curve_states"), r.f_evals, r.train_time_s) for r in rows]
+    if not all(j is not None and n for j, n, _ in finals):
+        return series
+    end = max(int(n) for _, n, _ in finals)
+    if end <= max(b for s in series for b in s[0]):
+        return series
+    return [(b + [end], j + [jf], w + [t]) for (b, j, w), (jf, _, t) in zip(series, finals)]
+
+
 def curve_series(env: EnvResult) -> dict[str, dict[str, np.ndarray]]:
     """Per learner: ``budget [P]``, ``gap [seeds, P]`` (J / J*_curve − 1, NaN where a seed
-    did not reach a point) and ``wall [seeds, P]`` (training seconds)."""
+    did not reach a point) and ``wall [seeds, P]`` (training seconds). The last point is the
+    final model where the grid stops before the learner's budget (:func:`_with_final_point`)."""
     j_star = _oracle_curve_J(env)
     by_key: dict[str, list[RowResult]] = {}
     for r in env.rows:
@@ -180,12 +198,13 @@ def curve_series(env: EnvResult) -> dict[str, dict[str, np.ndarray]]:
             by_key.setdefault(r.key, []).append(r)
     out = {}
     for key, rows in by_key.items():
-        budgets = sorted({b for r in rows for b in r.curve["budget"]})
+        series = _with_final_point(rows)
+        budgets = sorted({b for s in series for b in s[0]})
         col = {b: i for i, b in enumerate(budgets)}
         gap = np.full((len(rows), len(budgets)), np.nan)
         wall = np.full_like(gap, np.nan)
-        for i, r in enumerate(rows):
-            for b, j, w in zip(r.curve["budget"], r.curve["J"], r.curve["wall_time_s"]):
+        for i, (bs, js, ws) in enumerate(series):
+            for b, j, w in zip(bs, js, ws):
                 if j is None:
                     continue
                 gap[i, col[b]] = j / j_star - 1.0 if j_star and j_star > 0 else j

@@ -24,6 +24,7 @@ from pmp_agents.benchmark.tables import (
     _queries,
     _short_error,
     aggregates_markdown,
+    budget_to_gap_markdown,
     learned_flow_table,
     table1_side_by_side,
     true_dynamics_table,
@@ -206,6 +207,7 @@ def render_markdown(
     agg = aggregates_markdown(results, heading_level + 1, images)
     if agg:
         lines += agg
+    lines += budget_to_gap_markdown(results, heading_level + 1)
     return "\n".join(lines).rstrip() + "\n"
 
 

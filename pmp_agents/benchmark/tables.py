@@ -284,3 +284,43 @@ def aggregates_markdown(
     if images and "profiles" in images:
         lines += [f"![performance profiles]({images['profiles']})", ""]
     return lines
+
+
+def budget_to_gap_markdown(results: BenchmarkResults, level: int = 2) -> list[str]:
+    """Per env: the curve budget at which each learner's IQM gap over seeds first reaches
+    the threshold (1 %), with the budgets of its CI's ends, or its best IQM gap."""
+    block = (results.aggregates or {}).get("budget_to_gap") or {}
+    envs = block.get("envs") or {}
+    if not envs:
+        return []
+    pct = 100 * float(block.get("threshold", 0.01))
+    h = "#" * level
+    lines = [
+        f"{h} Counted f evaluations to a {pct:g} % gap",
+        "",
+        f"Per env and learner: the first budget of the curve grid (and the final model, at "
+        f"the seeds' largest budget) at which the IQM over seeds of J/J* − 1 on the curve "
+        f"states is ≤ {pct:g} %; in brackets the budgets at which the 95% bootstrap CI's upper "
+        f"and lower ends get there (rliable; — = never on the learner's curve); and the "
+        f"lowest IQM gap with its CI.",
+        "",
+    ]
+    for env_key, per in envs.items():
+        body = []
+        for key, v in per.items():
+            sure, possible = v["budget_ci"]
+            best = v["best"]
+            body.append(
+                [
+                    key,
+                    str(v["seeds"]),
+                    _queries(v["budget"]),
+                    f"[{_queries(sure)}, {_queries(possible)}]",
+                    f"{_f(100 * best['iqm'], 3)} % [{_f(100 * best['ci'][0], 3)}, "
+                    f"{_f(100 * best['ci'][1], 3)}] @ {best['budget']:,}",
+                ]
+            )
+        header = ["learner", "seeds", f"reaches {pct:g} % at", f"CI upper, lower ≤ {pct:g} % at",
+                  "best IQM gap [95% CI] @ budget"]  # fmt: skip
+        lines += [f"**{env_key}**", "", _table(header, body), ""]
+    return lines
