@@ -117,3 +117,9 @@ def test_budget_to_gap_reads_the_iqm_of_the_seeds_curves_and_the_final_model():
     lo, hi = ppo["best"]["ci"]
     assert lo <= 0.115 <= hi
     assert budget_to_gap(res, reps=200) == budget_to_gap(res, reps=200)  # seeded
+    from pmp_agents.benchmark.tables import budget_to_gap_markdown
+
+    res.aggregates = {"budget_to_gap": {"threshold": 0.01, "envs": budget_to_gap(res, reps=200)}}
+    text = "\n".join(budget_to_gap_markdown(res))
+    assert "to a 1 % gap" in text and "| neuralpmp | 4 | 20 |" in text
+    assert "| ppo | 4 | — | —, — |" in text.replace("[", "").replace("]", "")
