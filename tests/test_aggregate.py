@@ -123,3 +123,17 @@ def test_budget_to_gap_reads_the_iqm_of_the_seeds_curves_and_the_final_model():
     text = "\n".join(budget_to_gap_markdown(res))
     assert "to a 1 % gap" in text and "| neuralpmp | 4 | 20 |" in text
     assert "| ppo | 4 | — | —, — |" in text.replace("[", "").replace("]", "")
+
+
+def test_compute_section_sums_the_trials_and_bounds_the_time_on_n_machines():
+    from pmp_agents.benchmark.tables import compute_markdown
+
+    times = {"Pendulum-cont": {"ppo__seed0": 100.0, "ppo__seed1": 300.0, "oracle__seed0": 20.0}}
+    machine = {"cpu_count": 2, "trial_times_s": times}
+    res = BenchmarkResults(BenchmarkConfig(), {}, {}, machine, [], 0.0, "")
+    text = "\n".join(compute_markdown(res))
+    assert "3 trials, 7.0 min in all, the longest 300.0 s" in text
+    # 1 × 2 CPUs: max(300, 420 / 2) = 300 s .. 210 + 300 = 510 s
+    assert "1 × 2 CPUs: 5.0 min–8.5 min" in text
+    assert "| Pendulum-cont | ppo | 2 | 200.0 | 300.0 | 400.0 |" in text
+    assert compute_markdown(BenchmarkResults(BenchmarkConfig(), {}, {}, {}, [], 0.0, "")) == []

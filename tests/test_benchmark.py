@@ -359,6 +359,9 @@ def test_resume_keeps_finished_trials_of_the_same_settings(tmp_path, standins):
     models = ["test_zero", "neuralpmp"]
     first = run_benchmark(_config(tmp_path, models, resume=True), write=False)
     assert first.machine["engine"]["resumed_trials"] == 0
+    assert set(first.machine["trial_times_s"]["Pendulum-cont"]) == {
+        "test_zero__seed0", "neuralpmp__seed0",
+    }  # fmt: skip
     records = sorted((tmp_path / "out" / "trials").rglob("*.json"))
     stamps = [json.loads(p.read_text())["finished"] for p in records]
     again = run_benchmark(_config(tmp_path, models, resume=True), write=False)

@@ -351,16 +351,21 @@ def run_benchmark(
         run = _run_ray if cfg.engine == "ray" else _run_inline
         engine = run(todo, specs, cfg, out)
     engine["resumed_trials"] = len(grid) - len(todo)
-    envs = []
+    envs, trial_times = [], {}
     for i, spec in enumerate(specs):
+        units_i = [u for u in grid if u.env_index == i]
         records = [
             read_trial(trial_path(out, spec, u))
             # a trial that left no record (Ray lost it): recorded as failed
             or failure_record(u, "RuntimeError: the trial left no record", None, 0)
-            for u in grid
-            if u.env_index == i
+            for u in units_i
         ]
         envs.append(assemble(spec, records))
+        trial_times[envs[-1].key] = {
+            f"{u.family}__seed{u.seed}": float(rec.get("wall_time_s") or 0.0)
+            for u, rec in zip(units_i, records)
+        }
+    machine["trial_times_s"] = trial_times
     results = BenchmarkResults(
         config=cfg,
         protocol=_protocol(cfg),

@@ -25,6 +25,7 @@ from pmp_agents.benchmark.tables import (
     _short_error,
     aggregates_markdown,
     budget_to_gap_markdown,
+    compute_markdown,
     learned_flow_table,
     table1_side_by_side,
     true_dynamics_table,
@@ -208,6 +209,8 @@ def render_markdown(
     if agg:
         lines += agg
     lines += budget_to_gap_markdown(results, heading_level + 1)
+    if timings:
+        lines += compute_markdown(results, heading_level + 1)
     return "\n".join(lines).rstrip() + "\n"
 
 

@@ -324,3 +324,53 @@ def budget_to_gap_markdown(results: BenchmarkResults, level: int = 2) -> list[st
                   "best IQM gap [95% CI] @ budget"]  # fmt: skip
         lines += [f"**{env_key}**", "", _table(header, body), ""]
     return lines
+
+
+def compute_markdown(results: BenchmarkResults, level: int = 2) -> list[str]:
+    """Trial times per env and family (median and longest over seeds, sum), their total and
+    what the grid would take on ``N`` machines (list-scheduling bounds)."""
+    times = (results.machine or {}).get("trial_times_s") or {}
+    if not times:
+        return []
+    h = "#" * level
+    body, all_times = [], []
+    for env_key, per in times.items():
+        fams: dict[str, list[float]] = {}
+        for name, t in per.items():
+            fams.setdefault(name.rsplit("__seed", 1)[0], []).append(float(t))
+        for fam, ts in fams.items():
+            all_times += ts
+            body.append(
+                [
+                    env_key,
+                    fam,
+                    str(len(ts)),
+                    _secs(float(np.median(ts))),
+                    _secs(max(ts)),
+                    _secs(sum(ts)),
+                ]  # fmt: skip
+            )
+    total, longest = sum(all_times), max(all_times)
+    cpus = int((results.machine or {}).get("cpu_count") or 1)
+    scale = [
+        f"{n} × {cpus} CPUs: {_hours(max(longest, total / (n * cpus)))}–"
+        f"{_hours(total / (n * cpus) + longest)}"
+        for n in (1, 2, 4, 8)
+    ]
+    return [
+        f"{h} Compute",
+        "",
+        f"Trial wall times in seconds (one torch thread each; each trial's own clock, the "
+        f"trials of a resumed run included): {len(all_times)} trials, {_hours(total)} in all, "
+        f"the longest {_secs(longest)} s. One trial per CPU on N machines like this one takes "
+        f"between max(longest, total / CPUs) and total / CPUs + longest (list scheduling): "
+        + "; ".join(scale)
+        + ".",
+        "",
+        _table(["env", "family", "trials", "median s", "longest s", "sum s"], body),
+        "",
+    ]
+
+
+def _hours(seconds: float) -> str:
+    return f"{seconds / 3600:.2f} h" if seconds >= 3600 else f"{seconds / 60:.1f} min"
