@@ -101,7 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="f evaluations at which every learner is also evaluated on all test states "
-        "(default 1,000,000; 0: none).",
+        "(default 100,000; 0: none).",
     )
     p.add_argument(
         "--curve-budgets",

@@ -176,7 +176,9 @@ class BenchmarkConfig:
         the preset's iteration counts).
     :param matched_budget: ``f`` evaluations at which every learner is also evaluated on all
         test states (the row's ``extra["matched_budget"]``); RL rows train on to reach it;
-        None: no matched evaluation.
+        None: no matched evaluation. Default 100k: below NeuralPMP's default budget
+        (~140-160k), PPO's and SAC's tuned ones on Pendulum and CartPole, so every learner
+        is evaluated at the same count without training anyone past its own budget there.
     :param curve_budgets: the learning-curve grid in ``f`` evaluations, shared by every
         learner (default :data:`DEFAULT_CURVE_BUDGETS`); empty: no curves.
     :param n_curve: evaluation states of the learning curves (the first ``n_curve`` test
@@ -217,7 +219,7 @@ class BenchmarkConfig:
     control_modes: list[str] = field(default_factory=lambda: list(DEFAULT_CONTROL_MODES))
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
     budget: int | None = None
-    matched_budget: int | None = 1_000_000
+    matched_budget: int | None = 100_000
     curve_budgets: list[int] = field(default_factory=lambda: list(DEFAULT_CURVE_BUDGETS))
     n_curve: int = 500
     n_test: int = 2000
@@ -296,7 +298,7 @@ QUICK_SETTINGS: dict[str, Any] = {
 _FIELD_DEFAULTS = {
     "n_test": 2000,
     "budget": None,
-    "matched_budget": 1_000_000,
+    "matched_budget": 100_000,
     "curve_budgets": list(DEFAULT_CURVE_BUDGETS),
     "n_curve": 500,
     "seeds": [0, 1, 2, 3, 4],

@@ -98,8 +98,9 @@ PROTOCOL_V2 = """\
   training wall time (the curve's own evaluations excluded), median and inter-quartile band
   over seeds.
 - **Final evaluation** on all 2000 test states at each learner's tuned budget (the rows of
-  the tables) and at a matched budget (default 1M f evaluations, `--matched-budget`; RL
-  rows train on to reach it), beside it in the tables.
+  the tables) and at a matched budget (default 100k f evaluations, `--matched-budget`:
+  below every learner's own budget on Pendulum and CartPole; RL rows whose budget is
+  smaller train on to reach it), beside it in the tables.
 - **Seeds.** 5 training seeds per learner by default (`--seeds`); zero control and the
   oracle run once. Per row, the paper's adjusted variance and a bootstrap CI over the test
   states, as in v1.
@@ -120,8 +121,10 @@ PROTOCOL_V2 = """\
   on the second (same Python environment on both), then run the benchmark on the first
   with `--address FIRST:6379`; trial records travel back with their results (trained models
   and training TensorBoard logs stay on the machine that ran the trial unless `--out` is a
-  shared folder). Measured overhead on the 2-core development machine: about 9 s to start
-  the trial workers once per run, then about 0.03 s per trial.
+  shared folder). Ray's overhead, measured on the 2-core development machine in the 5-seed
+  run of this page (one trial at a time): about 4 s from `ray.init` to the first trial once
+  per run, then per trial a median 0.002 s (at most 0.07 s) between Ray's trial clock and
+  the trial's own.
 """
 
 
