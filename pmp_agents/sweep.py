@@ -135,6 +135,76 @@ def _max_abs(r: torch.Tensor, r_t: torch.Tensor) -> torch.Tensor:
     return torch.where(torch.isfinite(out), out, torch.full_like(out, torch.inf))
 
 
+def _linearise(hamiltonian, terminal_cost, q, p, tau, eye, jmat):
+    """Residuals, the linearised steps and the backward Riccati sweep at ``(q, p) [B, M+1, n]``
+    (one Newton iteration's left-hand side): ``(grad, hess, r, r_t, residual, S, v, Φ, c,
+    singular)``; rows whose sweep broke down get ``S = v = 0`` and an infinite residual."""
+    b, m1, n = q.shape
+    m, dtype = m1 - 1, q.dtype
+    grad, hess = _grad_hess(_of_z(hamiltonian, n), _midpoints(q, p))
+    hess = hess.reshape(b, m, 2 * n, 2 * n)
+    r = _step_residual(q, p, grad.reshape(b, m, 2 * n), tau)
+    g_t, g_tt = _grad_hess(terminal_cost, q[:, -1])
+    r_t = p[:, -1] - g_t
+    residual = _max_abs(r, r_t)
+    # linearised step: (I − τ/2 𝕁H) δz_{j+1} = (I + τ/2 𝕁H) δz_j − r_j
+    jh = (jmat @ hess) * (0.5 * tau)[None, :, None, None]
+    lhs = eye - jh
+    sol, info = torch.linalg.solve_ex(lhs, torch.cat([eye + jh, -r[..., None]], -1))
+    singular = (info != 0).any(1)  # [B]: a step's linearisation is singular
+    phi, c = sol[..., : 2 * n], sol[..., 2 * n]
+    # backward Riccati sweep δp_j = S_j δq_j + v_j
+    s_mat = torch.empty(b, m + 1, n, n, dtype=dtype)
+    v = torch.empty(b, m + 1, n, dtype=dtype)
+    s_mat[:, -1] = g_tt
+    v[:, -1] = -r_t
+    for j in range(m - 1, -1, -1):
+        f_qq, f_qp = phi[:, j, :n, :n], phi[:, j, :n, n:]
+        f_pq, f_pp = phi[:, j, n:, :n], phi[:, j, n:, n:]
+        s_next, v_next = s_mat[:, j + 1], v[:, j + 1]
+        mat = f_pp - s_next @ f_qp
+        rhs = torch.cat(
+            [
+                s_next @ f_qq - f_pq,
+                ((s_next @ c[:, j, :n, None])[..., 0] + v_next - c[:, j, n:])[..., None],
+            ],
+            -1,
+        )
+        sol, info = torch.linalg.solve_ex(mat, rhs)
+        singular = singular | (info != 0)  # a conjugate point of the linearisation
+        s_mat[:, j], v[:, j] = sol[..., :n], sol[..., n]
+    # rows whose sweep broke down (or whose gains overflowed) take no step and are reported
+    # as not converged
+    singular = singular | ~torch.isfinite(s_mat).all((1, 2, 3)) | ~torch.isfinite(v).all((1, 2))
+    s_mat = torch.where(singular[:, None, None, None], torch.zeros_like(s_mat), s_mat)
+    v = torch.where(singular[:, None, None], torch.zeros_like(v), v)
+    residual = torch.where(singular, torch.full_like(residual, torch.inf), residual)
+    return grad, hess, r, r_t, residual, s_mat, v, phi, c, singular
+
+
+def _forward_pass(s_mat, v, phi, c, singular):
+    """The Newton step ``(δq, δp) [B, M+1, n]`` of the linear problem (zero where singular)."""
+    b, m1, n, _ = s_mat.shape
+    m = m1 - 1
+    dq = torch.zeros(b, n, dtype=s_mat.dtype)
+    d_q, d_p = [dq], []
+    for j in range(m):
+        dp = (s_mat[:, j] @ dq[..., None])[..., 0] + v[:, j]
+        d_p.append(dp)
+        dq = (
+            (phi[:, j, :n, :n] @ dq[..., None])[..., 0]
+            + (phi[:, j, :n, n:] @ dp[..., None])[..., 0]
+            + c[:, j, :n]
+        )
+        d_q.append(dq)
+    d_p.append((s_mat[:, m] @ dq[..., None])[..., 0] + v[:, m])
+    step_q = torch.nan_to_num(torch.stack(d_q, 1), nan=0.0, posinf=0.0, neginf=0.0)
+    step_p = torch.nan_to_num(torch.stack(d_p, 1), nan=0.0, posinf=0.0, neginf=0.0)
+    step_q = torch.where(singular[:, None, None], torch.zeros_like(step_q), step_q)
+    step_p = torch.where(singular[:, None, None], torch.zeros_like(step_p), step_p)
+    return step_q, step_p
+
+
 def solve_extremal(
     hamiltonian: Hamiltonian,
     terminal_cost: Callable[[torch.Tensor], torch.Tensor],
@@ -188,84 +258,41 @@ def solve_extremal(
     gain = torch.zeros(b, m + 1, n, n, dtype=dtype)
     residual = torch.full((b,), torch.inf, dtype=dtype)
     iterations = 0
+    # the trajectories still iterating: one that converged, whose sweep broke down or whose
+    # step found no improvement keeps its iterate, its residual and the gains of its last
+    # linearisation (iterating it again would repeat the same computation)
+    active = torch.arange(b)
     for it in range(max_iter + 1):
         iterations = it
-        grad, hess = _grad_hess(_of_z(hamiltonian, n), _midpoints(q, p))
-        hess = hess.reshape(b, m, 2 * n, 2 * n)
-        r = _step_residual(q, p, grad.reshape(b, m, 2 * n), tau)
-        g_t, g_tt = _grad_hess(terminal_cost, q[:, -1])
-        r_t = p[:, -1] - g_t
-        residual = _max_abs(r, r_t)
-        # linearised step: (I − τ/2 𝕁H) δz_{j+1} = (I + τ/2 𝕁H) δz_j − r_j
-        jh = (jmat @ hess) * (0.5 * tau)[None, :, None, None]
-        lhs = eye - jh
-        sol, info = torch.linalg.solve_ex(lhs, torch.cat([eye + jh, -r[..., None]], -1))
-        singular = (info != 0).any(1)  # [B]: a step's linearisation is singular
-        phi, c = sol[..., : 2 * n], sol[..., 2 * n]
-        # backward Riccati sweep δp_j = S_j δq_j + v_j
-        s_mat = torch.empty(b, m + 1, n, n, dtype=dtype)
-        v = torch.empty(b, m + 1, n, dtype=dtype)
-        s_mat[:, -1] = g_tt
-        v[:, -1] = -r_t
-        for j in range(m - 1, -1, -1):
-            f_qq, f_qp = phi[:, j, :n, :n], phi[:, j, :n, n:]
-            f_pq, f_pp = phi[:, j, n:, :n], phi[:, j, n:, n:]
-            s_next, v_next = s_mat[:, j + 1], v[:, j + 1]
-            mat = f_pp - s_next @ f_qp
-            rhs = torch.cat(
-                [
-                    s_next @ f_qq - f_pq,
-                    ((s_next @ c[:, j, :n, None])[..., 0] + v_next - c[:, j, n:])[..., None],
-                ],
-                -1,
-            )
-            sol, info = torch.linalg.solve_ex(mat, rhs)
-            singular = singular | (info != 0)  # a conjugate point of the linearisation
-            s_mat[:, j], v[:, j] = sol[..., :n], sol[..., n]
-        # rows whose sweep broke down (or whose gains overflowed) take no step and are
-        # reported as not converged
-        singular = singular | ~torch.isfinite(s_mat).all((1, 2, 3)) | ~torch.isfinite(v).all((1, 2))
-        s_mat = torch.where(singular[:, None, None, None], torch.zeros_like(s_mat), s_mat)
-        v = torch.where(singular[:, None, None], torch.zeros_like(v), v)
-        residual = torch.where(singular, torch.full_like(residual, torch.inf), residual)
-        gain = s_mat
-        if bool((residual <= tol).all()) or it == max_iter:
+        qa, pa = q[active], p[active]
+        grad, hess, r, r_t, res_a, s_mat, v, phi, c, singular = _linearise(
+            hamiltonian, terminal_cost, qa, pa, tau, eye, jmat
+        )
+        gain[active], residual[active] = s_mat, res_a
+        going = res_a > tol
+        if not bool(going.any()) or it == max_iter:
             break
-        # forward pass of the linear problem
-        dq = torch.zeros(b, n, dtype=dtype)
-        d_q, d_p = [dq], []
-        for j in range(m):
-            dp = (s_mat[:, j] @ dq[..., None])[..., 0] + v[:, j]
-            d_p.append(dp)
-            dq = (
-                (phi[:, j, :n, :n] @ dq[..., None])[..., 0]
-                + (phi[:, j, :n, n:] @ dp[..., None])[..., 0]
-                + c[:, j, :n]
-            )
-            d_q.append(dq)
-        d_p.append((s_mat[:, m] @ dq[..., None])[..., 0] + v[:, m])
-        step_q = torch.nan_to_num(torch.stack(d_q, 1), nan=0.0, posinf=0.0, neginf=0.0)
-        step_p = torch.nan_to_num(torch.stack(d_p, 1), nan=0.0, posinf=0.0, neginf=0.0)
-        step_q = torch.where(singular[:, None, None], torch.zeros_like(step_q), step_q)
-        step_p = torch.where(singular[:, None, None], torch.zeros_like(step_p), step_p)
+        step_q, step_p = _forward_pass(s_mat, v, phi, c, singular)
         # per-trajectory backtracking on the squared residual
         merit = r.square().sum((1, 2)) + r_t.square().sum(1)
         merit = torch.where(torch.isfinite(merit), merit, torch.full_like(merit, torch.inf))
-        alpha = torch.ones(b, dtype=dtype)
-        accepted = residual <= tol  # converged rows keep their iterate
-        new_q, new_p = q.clone(), p.clone()
+        alpha = torch.ones(qa.shape[0], dtype=dtype)
+        accepted = ~going
+        improved = torch.zeros_like(going)
+        new_q, new_p = qa.clone(), pa.clone()
         for _ in range(max_halvings + 1):
-            trial_q = q + alpha[:, None, None] * step_q
-            trial_p = p + alpha[:, None, None] * step_p
+            trial_q = qa + alpha[:, None, None] * step_q
+            trial_p = pa + alpha[:, None, None] * step_p
             tr, tr_t = _residuals(hamiltonian, terminal_cost, trial_q, trial_p, tau)
             trial_merit = tr.square().sum((1, 2)) + tr_t.square().sum(1)
             ok = ~accepted & torch.isfinite(trial_merit) & (trial_merit < merit)
             new_q[ok], new_p[ok] = trial_q[ok], trial_p[ok]
-            accepted = accepted | ok
+            accepted, improved = accepted | ok, improved | ok
             if bool(accepted.all()):
                 break
             alpha = torch.where(accepted, alpha, 0.5 * alpha)
-        if not bool((accepted & (residual > tol)).any()):
+        if not bool(improved.any()):
             break  # no trajectory can improve: stalled
-        q, p = new_q, new_p
+        q[active[improved]], p[active[improved]] = new_q[improved], new_p[improved]
+        active = active[improved]
     return Extremal(q, p, gain, residual, residual <= tol, iterations)

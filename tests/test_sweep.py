@@ -156,6 +156,27 @@ def test_backtracking_never_raises_the_merit_and_reports_non_convergence():
     assert float(done.converged.double().mean()) > 0.9, done.residual
 
 
+def test_each_trajectory_is_solved_as_if_alone():
+    """Converged and stalled trajectories leave the Newton iterations: a batch that mixes
+    easy starts with far-off guesses gives every trajectory what it gets alone."""
+    pb = get_problem("Pendulum-cont")
+    q0 = pb.sample_initial_states(6, "test", np.random.default_rng(1))
+    times = torch.linspace(0.0, 1.0, 21, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(1)
+    p_guess = torch.zeros(6, 21, 2, dtype=torch.float64)
+    p_guess[::2] = 40.0 * torch.randn(3, 21, 2, dtype=torch.float64, generator=gen)
+    batch = solve_extremal(pb.reduced_hamiltonian, pb.terminal_cost, q0, times, None, p_guess, 5)
+    assert 0 < int(batch.converged.sum()) < 6  # a mixed batch
+    for i in range(6):
+        one = solve_extremal(
+            pb.reduced_hamiltonian, pb.terminal_cost, q0[i : i + 1], times, None,
+            p_guess[i : i + 1], 5,
+        )  # fmt: skip
+        for name in ("q", "p", "gain", "residual"):
+            torch.testing.assert_close(getattr(batch, name)[i : i + 1], getattr(one, name))
+        assert bool(batch.converged[i]) == bool(one.converged[0])
+
+
 def test_affine_hamiltonian_has_zero_hessian():
     q = torch.randn(3, 2, dtype=torch.float64)
     p = torch.randn(3, 2, dtype=torch.float64)
