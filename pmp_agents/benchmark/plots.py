@@ -44,22 +44,43 @@ def env_seeds(env: EnvResult) -> set[int]:
 
 
 # ======================================================================= plots
-def plot_env(env: EnvResult, path) -> Path:
-    """Eval cost over time per row, mean ± √(adjusted variance), like the paper's figure.
+def _seed_groups(rows: list[RowResult], metric: str) -> list[list[RowResult]]:
+    """Rows of one model (and, in the true dynamics, one control mode) over the seeds, in
+    row order; the learned flow does not depend on the control mode (one row per seed)."""
+    groups: dict[tuple, list[RowResult]] = {}
+    for r in rows:
+        key = (r.key,) if metric == "learned_flow" else (r.key, r.control_mode)
+        members = groups.setdefault(key, [])
+        if metric == "learned_flow" and any(x.seed == r.seed for x in members):
+            continue
+        members.append(r)
+    return list(groups.values())
 
-    Left: true dynamics (every row; one colour per model, one line style per control
+
+def _group_label(group: list[RowResult], metric: str) -> str:
+    r = group[0]
+    label = r.label
+    if metric == "true_dynamics" and r.control_mode is not None:
+        default = r.extra.get("default_control_mode") == r.control_mode
+        label += f" [{r.control_mode}{' (default)' if default else ''}]"
+    if len(group) > 1:
+        label += f" ({len(group)} seeds)"
+    return label
+
+
+def plot_env(env: EnvResult, path) -> Path:
+    """Eval cost over time per model, mean ± √(adjusted variance), like the paper's figure.
+
+    Left: true dynamics (every model; one colour per model, one line style per control
     mode); right: learned flow (one line per Hamiltonian model: it does not depend on the
-    control mode), if any.
+    control mode), if any. With several seeds a line is the mean over the seeds of their
+    means, and its band the mean of their √(adjusted variance).
     """
     plt = _plt()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     ok = [r for r in env.rows if r.ok]
-    flow_rows, seen = [], set()
-    for r in ok:
-        if r.learned_flow is not None and (r.key, r.seed) not in seen:
-            seen.add((r.key, r.seed))
-            flow_rows.append(r)
+    flow_rows = [r for r in ok if r.learned_flow is not None]
     panels = [("true dynamics (all rows)", ok, "true_dynamics")]
     if flow_rows:
         panels.append(
@@ -74,28 +95,35 @@ def plot_env(env: EnvResult, path) -> Path:
     keys = [k for k in dict.fromkeys(r.key for r in ok) if k not in fixed]
     colours = {**{k: palette[i % len(palette)] for i, k in enumerate(keys)}, **fixed}
     styles = ["-", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1, 1, 1))]
-    mode_rank: dict[tuple, int] = {}
+    modes: dict[str, list] = {}
     for r in ok:
-        group = [x for x in ok if x.key == r.key and x.seed == r.seed]
-        mode_rank[(r.key, r.seed, r.control_mode)] = group.index(r)
+        modes.setdefault(r.key, [])
+        if r.control_mode not in modes[r.key]:
+            modes[r.key].append(r.control_mode)
     for ax, (title, rows, metric) in zip(axes[0], panels):
         all_vals = []
-        for r in rows:
-            st = getattr(r, metric)["eval_cost"]
-            mean = np.array([np.nan if v is None else v for v in st.mean], dtype=float)
-            var = np.array([np.nan if v is None else v for v in st.adjusted_variance], dtype=float)
-            sd = np.sqrt(np.clip(var, 0.0, None))
+        for group in _seed_groups(rows, metric):
+            means, sds = [], []
+            for r in group:
+                st = getattr(r, metric)["eval_cost"]
+                means.append([np.nan if v is None else v for v in st.mean])
+                var = np.array(
+                    [np.nan if v is None else v for v in st.adjusted_variance], dtype=float
+                )
+                sds.append(np.sqrt(np.clip(var, 0.0, None)))
+            mean = np.mean(np.asarray(means, dtype=float), 0)
+            sd = np.mean(np.asarray(sds, dtype=float), 0)
+            r = group[0]
             if r.key in ("oracle", "zero"):
                 style = "--"
             elif metric == "learned_flow":
                 style = "-"
             else:
-                style = styles[mode_rank[(r.key, r.seed, r.control_mode)] % len(styles)]
-            label = r.name if metric == "true_dynamics" else r.label
-            if metric == "learned_flow" and r.seed is not None and len(env_seeds(env)) > 1:
-                label += f" (seed {r.seed})"
+                style = styles[modes[r.key].index(r.control_mode) % len(styles)]
             colour = colours[r.key]
-            ax.plot(t, mean, linestyle=style, color=colour, label=label, lw=1.6)
+            ax.plot(
+                t, mean, linestyle=style, color=colour, label=_group_label(group, metric), lw=1.6
+            )
             ax.fill_between(t, mean - sd, mean + sd, color=colour, alpha=0.12, lw=0)
             all_vals.append(mean[np.isfinite(mean)])
         vals = np.concatenate(all_vals) if all_vals else np.array([])
@@ -111,7 +139,9 @@ def plot_env(env: EnvResult, path) -> Path:
             fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False
         )
     n = ok[0].true_dynamics["eval_cost"].n if ok else 0
-    fig.suptitle(f"{env.key}: eval cost over {n} test states", fontsize=11)
+    seeds = len(env_seeds(env))
+    over = f", mean over {seeds} training seeds" if seeds > 1 else ""
+    fig.suptitle(f"{env.key}: eval cost over {n} test states{over}", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
@@ -267,11 +297,12 @@ def plot_curves(env: EnvResult, path) -> Path | None:
             ax.set_ylabel("gap to the oracle, J / J* − 1")
             ax.grid(alpha=0.3, which="both")
         handles, labels = axes[0][0].get_legend_handles_labels()
-        fig.legend(
-            handles, labels, loc="lower center", ncol=3, frameon=False, bbox_to_anchor=(0.5, -0.08)
-        )
         fig.suptitle(f"{env.key}: learning curves (median, inter-quartile band over seeds)")
         fig.tight_layout()
+        # below the axes (after the layout, so the axis labels keep their room)
+        fig.legend(
+            handles, labels, loc="upper center", ncol=3, frameon=False, bbox_to_anchor=(0.5, 0.0)
+        )
         fig.savefig(path, dpi=110, bbox_inches="tight")
         plt.close(fig)
     return path
