@@ -137,8 +137,8 @@ def _max_abs(r: torch.Tensor, r_t: torch.Tensor) -> torch.Tensor:
 
 def _linearise(hamiltonian, terminal_cost, q, p, tau, eye, jmat):
     """Residuals, the linearised steps and the backward Riccati sweep at ``(q, p) [B, M+1, n]``
-    (one Newton iteration's left-hand side): ``(grad, hess, r, r_t, residual, S, v, Φ, c,
-    singular)``; rows whose sweep broke down get ``S = v = 0`` and an infinite residual."""
+    (one Newton iteration's left-hand side): ``(r, r_t, residual, S, v, Φ, c, singular)``;
+    rows whose sweep broke down get ``S = v = 0`` and an infinite residual."""
     b, m1, n = q.shape
     m, dtype = m1 - 1, q.dtype
     grad, hess = _grad_hess(_of_z(hamiltonian, n), _midpoints(q, p))
@@ -179,7 +179,7 @@ def _linearise(hamiltonian, terminal_cost, q, p, tau, eye, jmat):
     s_mat = torch.where(singular[:, None, None, None], torch.zeros_like(s_mat), s_mat)
     v = torch.where(singular[:, None, None], torch.zeros_like(v), v)
     residual = torch.where(singular, torch.full_like(residual, torch.inf), residual)
-    return grad, hess, r, r_t, residual, s_mat, v, phi, c, singular
+    return r, r_t, residual, s_mat, v, phi, c, singular
 
 
 def _forward_pass(s_mat, v, phi, c, singular):
@@ -265,7 +265,7 @@ def solve_extremal(
     for it in range(max_iter + 1):
         iterations = it
         qa, pa = q[active], p[active]
-        grad, hess, r, r_t, res_a, s_mat, v, phi, c, singular = _linearise(
+        r, r_t, res_a, s_mat, v, phi, c, singular = _linearise(
             hamiltonian, terminal_cost, qa, pa, tau, eye, jmat
         )
         gain[active], residual[active] = s_mat, res_a

@@ -25,7 +25,9 @@ IQM and its CI from rliable, one task).
 
 from __future__ import annotations
 
+import contextlib
 import warnings
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -112,16 +114,22 @@ def rliable_aggregates(
     :return: ``{"iqm": {k: {"value", "ci"}}, "mean": ..., "profile": {"tau", k: {"value",
         "ci_low", "ci_high"}}, "probability_of_improvement": {"x>y": {"value", "ci"}}}``.
     """
-    # rliable's StratifiedBootstrap draws its resamples from numpy's *global* generator
-    # (np.random.choice; its random_state argument is not used for them): seed that one for
-    # reproducible intervals, and give the caller's global state back afterwards
+    with _seeded_rliable(seed):
+        return _rliable_aggregates(scores, seed, reps, taus, pairs, level)
+
+
+@contextlib.contextmanager
+def _seeded_rliable(seed: int) -> Iterator[None]:
+    """rliable's StratifiedBootstrap draws its resamples from numpy's *global* generator
+    (np.random.choice; its random_state argument is not used for them): seed that one for
+    reproducible intervals, give the caller's global state back afterwards, and silence
+    arch's (under rliable) deprecation of the RandomState rliable hands it."""
     state = np.random.get_state()  # noqa: NPY002  (rliable uses the legacy global one)
     np.random.seed(seed)  # noqa: NPY002
     try:
         with warnings.catch_warnings():
-            # arch (under rliable) deprecates the RandomState rliable hands it
             warnings.simplefilter("ignore", FutureWarning)
-            return _rliable_aggregates(scores, seed, reps, taus, pairs, level)
+            yield
     finally:
         np.random.set_state(state)  # noqa: NPY002
 
@@ -235,23 +243,17 @@ def budget_to_gap(
     from pmp_agents.benchmark.plots import curve_series
 
     out: dict[str, dict[str, Any]] = {}
-    state = np.random.get_state()  # noqa: NPY002  (rliable's bootstrap: the global one)
-    np.random.seed(seed)  # noqa: NPY002
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FutureWarning)
-            for env in results.envs:
-                if next((r for r in env.rows if r.key == "oracle" and r.ok), None) is None:
-                    continue
-                per = {}
-                for key, series in curve_series(env).items():
-                    entry = _crossing(series["budget"], series["gap"], threshold, seed, reps, level)
-                    if entry is not None:
-                        per[key] = entry
-                if per:
-                    out[env.key] = per
-    finally:
-        np.random.set_state(state)  # noqa: NPY002
+    with _seeded_rliable(seed):
+        for env in results.envs:
+            if next((r for r in env.rows if r.key == "oracle" and r.ok), None) is None:
+                continue
+            per = {}
+            for key, series in curve_series(env).items():
+                entry = _crossing(series["budget"], series["gap"], threshold, seed, reps, level)
+                if entry is not None:
+                    per[key] = entry
+            if per:
+                out[env.key] = per
     return out
 
 
