@@ -484,11 +484,12 @@ class NeuralPMP(BaseAlgorithm):
 
     def _forward_trainer(self) -> ForwardTrainer:
         if self._forward is None:
+            cfg = self.config
             self._forward = ForwardTrainer(
-                self.config, self.policy, self._access, self._pool,
+                cfg, self.policy, self._access, self._pool,
                 self.logger.record_mean if hasattr(self, "_logger") else (lambda k, v: None),
                 self._check_finite("forward"),
-                self._plan_nodes if self.config.plan_queries > 0 else None,
+                self._plan_nodes if cfg.plan_queries or cfg.rollout_queries else None,
             )  # fmt: skip
         return self._forward
 
