@@ -69,11 +69,6 @@ class NeuralPMPConfig:
         the current ``h_θ``) are queried at every cost search: ``f`` at each plan node and
         its planned control, fitted like the local samples (0: off). The planner's
         trajectories are where an optimistic model is wrong.
-    :param rollout_queries: train states rolled out in the true system at every cost search,
-        under the acting sweep's planned controls plus correlated noise of the control span
-        (AR(1), correlation time 0.1 T): every RK4 stage of the rollout is a counted value
-        of ``f``, fitted like the local samples (0: off). Takes the data where a swing-up
-        or a long manoeuvre goes, which local samples around the train states never reach.
     :param keep_best: keep the phase-1 checkpoint with the lowest true-dynamics J on the
         validation states (their rollouts are counted).
     :param n_validation_states: validation states (test distribution, the learner's own seed).
@@ -122,7 +117,6 @@ class NeuralPMPConfig:
     local_samples: int = 32
     local_dynamics_fit: float = 1000.0
     plan_queries: int = 0
-    rollout_queries: int = 0
     keep_best: bool = True
     n_validation_states: int = 32
     eval_interval: int = 100
@@ -180,8 +174,8 @@ class NeuralPMPConfig:
             "substeps", "act_sweep_iterations",
         )  # fmt: skip
         non_negative = (
-            "nodes_per_flow", "local_samples", "plan_queries", "rollout_queries",
-            "forward_iterations", "warmup_iterations", "backward_iterations",
+            "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",
+            "warmup_iterations", "backward_iterations",
         )  # fmt: skip
         for names, low in ((positive, 1), (non_negative, 0)):
             for name in names:

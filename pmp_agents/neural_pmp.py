@@ -484,12 +484,11 @@ class NeuralPMP(BaseAlgorithm):
 
     def _forward_trainer(self) -> ForwardTrainer:
         if self._forward is None:
-            cfg = self.config
             self._forward = ForwardTrainer(
-                cfg, self.policy, self._access, self._pool,
+                self.config, self.policy, self._access, self._pool,
                 self.logger.record_mean if hasattr(self, "_logger") else (lambda k, v: None),
                 self._check_finite("forward"),
-                self._plan_nodes if cfg.plan_queries or cfg.rollout_queries else None,
+                self._plan_nodes if self.config.plan_queries > 0 else None,
             )  # fmt: skip
         return self._forward
 

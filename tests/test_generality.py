@@ -10,13 +10,7 @@ import torch
 import pmp_agents  # noqa: F401  (registers the ids)
 from pmp_agents import NeuralPMP
 from pmp_agents.baselines import solve_oracle
-from pmp_agents.envs import (
-    ControlEnv,
-    DoubleIntegratorProblem,
-    PendulumProblem,
-    get_problem,
-    rollout,
-)
+from pmp_agents.envs import ControlEnv, DoubleIntegratorProblem, PendulumProblem, get_problem
 from pmp_agents.envs.access import SystemAccess
 from pmp_agents.envs.lqr_n import zoh_discretise
 from pmp_agents.evaluation import rollout_model
@@ -145,37 +139,3 @@ def test_plan_queries_store_the_true_f_at_the_planned_nodes_and_are_counted():
     assert (u.abs() <= float(pb._high_np[0]) + 1e-9).all()  # controls within the box
     off = NeuralPMP(ControlEnv(pb), **_TINY_PLAN).learn(phase="forward")
     assert model.num_timesteps - off.num_timesteps == int(planned.sum())
-
-
-def test_rollout_queries_integrate_the_true_system_from_counted_values_of_f():
-    pb = get_problem("Pendulum-cont")
-    model = NeuralPMP(ControlEnv(pb), rollout_queries=2, **_TINY_PLAN)
-    data = model._forward_trainer().data
-    b, n_steps, per_step = 3, pb.num_steps, 4 * pb.substeps
-    q0 = pb.sample_initial_states(b, "train", np.random.default_rng(1)).double()
-    controls = 0.5 * torch.rand(b, n_steps, pb.control_dim, dtype=torch.float64) - 0.25
-    before = model.access_counts["dynamics_values"]
-    stored = data.push_rollout(q0, controls)
-    assert stored == b * n_steps * per_step == model.access_counts["dynamics_values"] - before
-    mem = data.local
-    q, u, f = mem.column("q"), mem.column("u"), mem.column("f")
-    torch.testing.assert_close(f, pb.dynamics(q, u))
-    assert (mem.column("anchor") < -0.5).all()
-    # the first stage of every step is the true state there: the problem's own RK4
-    first = q.reshape(n_steps, per_step, b, -1)[:, 0].transpose(0, 1)
-    true = rollout(pb, q0, controls=controls).states[:, :-1]
-    torch.testing.assert_close(first, true)
-    torch.testing.assert_close(u.reshape(n_steps, per_step, b, -1)[:, 0].transpose(0, 1), controls)
-
-
-def test_rollout_queries_are_counted_in_the_budget_estimate_and_the_total():
-    pb = get_problem("Pendulum-cont")
-    model = NeuralPMP(ControlEnv(pb), rollout_queries=2, **_TINY_PLAN)
-    estimate = model._forward_estimate(6)
-    model.learn(phase="forward")
-    assert model.num_timesteps == model.access_counts["total"] <= estimate
-    rows = int((model._forward.data.local.column("anchor")[:, 0] < -0.5).sum())
-    # rounds at iterations 2 and 4: ≤ 2 rollouts of N steps, 4 · substeps evaluations each
-    assert 0 < rows <= 2 * 2 * pb.num_steps * 4 * pb.substeps
-    off = NeuralPMP(ControlEnv(pb), **_TINY_PLAN).learn(phase="forward")
-    assert model.num_timesteps - off.num_timesteps == 2 * 2 * pb.num_steps * 4 * pb.substeps

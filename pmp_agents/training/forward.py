@@ -31,7 +31,6 @@ __all__ = ["ForwardTrainer"]
 
 _DISTILL_STEPS = 10
 _LOCAL_SPREAD = 5.0
-_ROLLOUT_CORRELATION = 0.1  # correlation time of the rollout noise, in horizons
 
 
 class ForwardTrainer:
@@ -57,11 +56,8 @@ class ForwardTrainer:
         check_finite: Callable[[str, torch.Tensor], None],
         planner: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> None:
-        if (cfg.plan_queries > 0 or cfg.rollout_queries > 0) and planner is None:
-            raise ValueError(
-                "plan_queries > 0 or rollout_queries > 0 needs a planner (the model's "
-                "acting sweep)."
-            )
+        if cfg.plan_queries > 0 and planner is None:
+            raise ValueError("plan_queries > 0 needs a planner (the model's acting sweep).")
         self.cfg, self.policy, self.access, self.pool = cfg, policy, access, pool
         self.planner = planner
         self.record, self.check_finite = record, check_finite
@@ -195,8 +191,6 @@ class ForwardTrainer:
                 pick = torch.randint(0, self.pool.shape[0], (cfg.plan_queries,))
                 q_plan, p_plan = self.planner(self.pool[pick])
                 self.record("train/plan_nodes", float(self.data.push_plan(q_plan, p_plan)))
-            if cfg.rollout_queries > 0:
-                self._rollout_queries()
         table = self.search.batch(cfg.batch_size) if self.search is not None else None
         clean = None
         if cfg.exploration_noise > 0:
@@ -210,29 +204,6 @@ class ForwardTrainer:
         if not cfg.joint:
             self._hamiltonian_steps()
 
-    def _rollout_queries(self) -> None:
-        """True rollouts of the planned controls plus correlated noise from train states."""
-        k = self.cfg.rollout_queries
-        q0 = self.pool[torch.randint(0, self.pool.shape[0], (k,))]
-        q_plan, p_plan = self.planner(q0)
-        pol = self.policy
-        with torch.no_grad():
-            flat = pol.control(
-                q_plan.reshape(-1, q0.shape[1]), p_plan.reshape(-1, q0.shape[1]),
-                pol.acting_hamiltonian,
-            )  # fmt: skip
-        u_plan = torch.nan_to_num(flat.reshape(k, q_plan.shape[1], -1))
-        tau = torch.diff(self.grid) / (_ROLLOUT_CORRELATION * float(self.grid[-1] - self.grid[0]))
-        rho = torch.exp(-tau)
-        xi = torch.randn(k, u_plan.shape[-1], dtype=u_plan.dtype)
-        noise = []
-        for r in rho:  # AR(1): unit variance, correlation time _ROLLOUT_CORRELATION · T
-            noise.append(xi)
-            xi = r * xi + torch.sqrt(1.0 - r * r) * torch.randn_like(xi)
-        span = pol.control_span.to(u_plan.dtype)
-        controls = u_plan + span * torch.stack(noise, 1)
-        self.record("train/rollout_tuples", float(self.data.push_rollout(q0, controls)))
-
     def _search_round(self, it: int) -> bool:
         """Whether iteration ``it`` starts with a cost search (and the plan queries)."""
         cfg = self.cfg
@@ -241,10 +212,8 @@ class ForwardTrainer:
         )
 
     def plan_cost(self) -> int:
-        """Counted evaluations of one round of plan and rollout queries at most."""
-        acc = self.access
-        rollouts = self.cfg.rollout_queries * acc.num_steps * acc.evaluations_per_step
-        return self.cfg.plan_queries * acc.num_steps + rollouts
+        """Counted evaluations of one round of plan queries at most."""
+        return self.cfg.plan_queries * self.access.num_steps
 
     def iteration_cost(self, it: int | None = None) -> int:
         """Counted evaluations of iteration ``it`` at most (None: an iteration after the

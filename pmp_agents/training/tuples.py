@@ -148,57 +148,6 @@ class TupleData:
         anchor = torch.full((q.shape[0],), _PLAN_ROW, dtype=q.dtype)
         return self.local.push(q=q, u=u, f=f, l=l_val, anchor=anchor)
 
-    def push_rollout(self, q0: torch.Tensor, controls: torch.Tensor) -> int:
-        """Integrate the true system from ``q0 [B, n]`` under piecewise-constant
-        ``controls [B, N, m]`` (clipped to the box) with the problem's own scheme (RK4 with
-        its substeps, or Euler) from counted values of ``f``, and store every stage point
-        ``(q, u, f(q, u))`` in the local memory (``evaluations_per_step`` evaluations per
-        state-step). A row leaves the rollout once it is non-finite or beyond
-        ``_PLAN_BOUND`` q scales. Return the number of tuples stored."""
-        acc, h = self.access, self.policy.hamiltonian
-        grid = torch.as_tensor(acc.time_grid, dtype=q0.dtype)
-        lo, hi = acc.control_bounds(q0)
-        controls = torch.maximum(torch.minimum(controls.detach(), hi), lo)
-        euler = acc.integrator == "euler"
-        subs = 1 if euler else acc.substeps
-        rows: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
-
-        def ask(q, u):
-            f = acc.dynamics(q, u)
-            rows.append((q, u, f))
-            return f
-
-        def inside(q):
-            ok = torch.isfinite(q).all(-1)
-            return ok & (((q - h.q_shift) / h.q_scale).abs() < _PLAN_BOUND).all(-1)
-
-        q, live = q0.detach(), torch.arange(q0.shape[0])
-        for k in range(controls.shape[1]):
-            keep = inside(q)
-            q, live = q[keep], live[keep]
-            if q.shape[0] == 0:
-                break
-            u, dt = controls[live, k], float(grid[k + 1] - grid[k]) / subs
-            for _ in range(subs):
-                if euler:
-                    q = q + dt * ask(q, u)
-                    continue
-                k1 = ask(q, u)
-                k2 = ask(q + 0.5 * dt * k1, u)
-                k3 = ask(q + 0.5 * dt * k2, u)
-                k4 = ask(q + dt * k3, u)
-                q = q + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        if not rows:
-            return 0
-        qq, uu, ff = (torch.cat(c) for c in zip(*rows))
-        ok = inside(qq) & torch.isfinite(ff).all(-1)
-        qq, uu, ff = qq[ok], uu[ok], ff[ok]
-        if qq.shape[0] == 0:
-            return 0
-        l_val = acc.running_cost(qq, uu).detach()
-        anchor = torch.full((qq.shape[0],), _PLAN_ROW, dtype=qq.dtype)
-        return self.local.push(q=qq, u=uu, f=ff, l=l_val, anchor=anchor)
-
     # ------------------------------------------------------------------ losses
     def _scales(self) -> dict[str, torch.Tensor]:
         if not self.cfg.normalize:
