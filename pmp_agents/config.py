@@ -54,6 +54,13 @@ class NeuralPMPConfig:
     :param gradient_steps: ``h_θ`` steps per iteration.
     :param buffer_size: replay capacity (FIFO; not saved).
     :param hamiltonian_learning_rate: Adam rate of ``h_θ`` (None: ``learning_rate``).
+    :param hamiltonian_lr_outputs: the structured ``h_θ``'s rate is
+        ``hamiltonian_learning_rate × min(1, √(hamiltonian_lr_outputs / k))`` with
+        ``k = n(1 + m)`` the outputs of its dynamics heads ``a(q)``, ``B(q)`` (0: no
+        scaling). Adam moves every weight of the shared body by about the rate per step, and
+        each such move changes all ``k`` outputs: at ``k = 544`` (``LQR-n32``) the fit at
+        3e-3 drifts upward on fixed data, at 3e-4 it converges; at ``k ≤ 8`` (Pendulum,
+        CartPole, the double integrator) 3e-3 is better than 3e-4.
     :param joint: train ``h_θ`` and ``P_φ`` on the sum of the phase-1 terms (the paper's
         L(θ, φ)); default: β1 trains ``h_θ``, α1/α2 train ``P_φ``.
     :param cost_search: choose costates by the cost predicted along the model's own flow
@@ -109,6 +116,7 @@ class NeuralPMPConfig:
     gradient_steps: int = 4
     buffer_size: int = 20_000
     hamiltonian_learning_rate: float | None = 3e-3
+    hamiltonian_lr_outputs: int = 8
     joint: bool = False
     cost_search: bool = True
     search_interval: int = 25
@@ -175,7 +183,7 @@ class NeuralPMPConfig:
         )  # fmt: skip
         non_negative = (
             "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",
-            "warmup_iterations", "backward_iterations",
+            "warmup_iterations", "backward_iterations", "hamiltonian_lr_outputs",
         )  # fmt: skip
         for names, low in ((positive, 1), (non_negative, 0)):
             for name in names:

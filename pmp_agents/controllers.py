@@ -121,8 +121,10 @@ class SweepFeedback(_Controller):
 
         Newton with a Riccati sweep from two starts, the zero costate and the flow of
         ``P_φ(q0)``; per state the converged solution with the lowest predicted cost
-        ``Ĵ = Σ τ l̂ + g(q̂_T)`` wins. Where no start converges: the open-loop flow of
-        ``P_φ(q0)`` with zero gain.
+        ``Ĵ = Σ τ l̂ + g(q̂_T)`` wins. Where no start converges: the last iterate of the
+        start with the smallest residual and the gains of its last linearisation (a stalled
+        Newton iterate is still a path from ``q0`` with its feedback); where no start has a
+        finite residual, the open-loop flow of ``P_φ(q0)`` with zero gain.
 
         :return: ``(q̂ [B, N−k0, n], p̂ [B, N−k0, n], S [B, N−k0, n, n], Ĵ [B])`` at the
             control times ``t_{k0} … t_{N−1}`` (``Ĵ`` inf where no start converged).
@@ -139,10 +141,19 @@ class SweepFeedback(_Controller):
         flow_q = torch.nan_to_num(fl.q, nan=0.0).clamp(-1e6, 1e6)
         flow_p = torch.nan_to_num(fl.p, nan=0.0).clamp(-1e6, 1e6)
         best = None
+        nearest = None  # (q, p, gain, residual) of the smallest residual, converged or not
         for guess in ((None, None), (flow_q, flow_p)):
             ex = solve_extremal(
                 h, self.terminal_cost, q0, times, *guess, max_iter=self.sweep_iterations
             )
+            res = torch.where(torch.isfinite(ex.residual), ex.residual, math.inf)
+            if nearest is None:
+                nearest = [ex.q, ex.p, ex.gain, res]
+            else:
+                closer = res < nearest[3]
+                for i, new in enumerate((ex.q, ex.p, ex.gain, res)):
+                    shape = (-1,) + (1,) * (new.ndim - 1)
+                    nearest[i] = torch.where(closer.reshape(shape), new, nearest[i])
             with torch.no_grad():
                 qm = 0.5 * (ex.q[:, 1:] + ex.q[:, :-1]).reshape(-1, n)
                 pm = 0.5 * (ex.p[:, 1:] + ex.p[:, :-1]).reshape(-1, n)
@@ -159,9 +170,14 @@ class SweepFeedback(_Controller):
         q_hat, p_hat, gain, j = best
         failed = ~torch.isfinite(j)
         if bool(failed.any()):
-            q_hat = torch.where(failed[:, None, None], flow_q, q_hat)
-            p_hat = torch.where(failed[:, None, None], flow_p, p_hat)
-            gain = torch.where(failed[:, None, None, None], torch.zeros_like(gain), gain)
+            stalled = failed & torch.isfinite(nearest[3])
+            q_hat = torch.where(stalled[:, None, None], nearest[0], q_hat)
+            p_hat = torch.where(stalled[:, None, None], nearest[1], p_hat)
+            gain = torch.where(stalled[:, None, None, None], nearest[2], gain)
+            lost = failed & ~stalled
+            q_hat = torch.where(lost[:, None, None], flow_q, q_hat)
+            p_hat = torch.where(lost[:, None, None], flow_p, p_hat)
+            gain = torch.where(lost[:, None, None, None], torch.zeros_like(gain), gain)
         nodes = torch.arange(self.num_steps - k0) * s
         return q_hat[:, nodes], p_hat[:, nodes], gain[:, nodes], j
 

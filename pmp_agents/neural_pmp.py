@@ -356,7 +356,7 @@ class NeuralPMP(BaseAlgorithm):
     def _build_optimizers(self) -> None:
         pol = self.policy
         lr = float(self.lr_schedule(1.0))
-        lr_h = self.config.hamiltonian_learning_rate or lr
+        lr_h = (self.config.hamiltonian_learning_rate or lr) * self._lr_width_factor()
         h_params = list(pol.hamiltonian.parameters())
         if pol.input_gain is not None:
             h_params += list(pol.input_gain.parameters())
@@ -368,6 +368,15 @@ class NeuralPMP(BaseAlgorithm):
             + list(pol.decoder_hamiltonian.parameters()),
             lr=lr,
         )
+
+    def _lr_width_factor(self) -> float:
+        """``min(1, √(hamiltonian_lr_outputs / k))`` for the structured ``h_θ`` with
+        ``k = n(1 + m)`` dynamics outputs; 1 for the MLP ``h_θ`` or without scaling."""
+        ref = self.config.hamiltonian_lr_outputs
+        if ref == 0 or not hasattr(self.policy.hamiltonian, "parts"):
+            return 1.0
+        n, m = self._problem.state_dim, self._problem.control_dim
+        return min(1.0, math.sqrt(ref / (n * (1 + m))))
 
     def _build_controller(self) -> None:
         self._controller = make_controller(

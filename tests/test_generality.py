@@ -139,3 +139,18 @@ def test_plan_queries_store_the_true_f_at_the_planned_nodes_and_are_counted():
     assert (u.abs() <= float(pb._high_np[0]) + 1e-9).all()  # controls within the box
     off = NeuralPMP(ControlEnv(pb), **_TINY_PLAN).learn(phase="forward")
     assert model.num_timesteps - off.num_timesteps == int(planned.sum())
+
+
+def test_structured_hamiltonian_rate_shrinks_with_its_output_width():
+    """``h_θ``'s Adam rate is the configured one up to ``k = n(1+m) = 8`` outputs and
+    ``× √(8/k)`` beyond (``LQR-n32``: k = 544); the paper's MLP ``h_θ`` is not scaled."""
+
+    def rate(model):
+        return model.policy.optimizer_hamiltonian.param_groups[0]["lr"]
+
+    assert rate(NeuralPMP("CartPole-cont")) == pytest.approx(3e-3)
+    assert rate(NeuralPMP("LQR-n32")) == pytest.approx(3e-3 * (8 / 544) ** 0.5)
+    assert rate(NeuralPMP("LQR-n32", hamiltonian_lr_outputs=0)) == pytest.approx(3e-3)
+    assert rate(NeuralPMP("LQR-n32", preset="paper")) == pytest.approx(1e-3)
+    with pytest.raises(ValueError, match="hamiltonian_lr_outputs must be an integer >= 0"):
+        NeuralPMP("LQR-n32", hamiltonian_lr_outputs=-1)

@@ -190,6 +190,33 @@ def test_sweep_plan_converges_on_the_trained_model(model):
     assert torch.allclose(q_hat[:, 0], q0)
 
 
+def test_plan_without_convergence_keeps_the_nearest_iterate_and_its_gains(model):
+    """Where no Newton start converges (here: no iteration allowed), the plan is the start
+    with the smallest residual and the gains of its linearisation, not an open-loop flow
+    with zero gain (which lets an unstable mode run away in closed loop)."""
+    from pmp_agents.controllers import SweepFeedback
+    from pmp_agents.sweep import solve_extremal
+
+    q0 = model.problem.sample_initial_states(6, "test", np.random.default_rng(3))
+    ctrl = SweepFeedback(
+        model.policy, model._grid, model.problem.terminal_cost, True,
+        model._flow_kwargs(), sweep_substeps=1, sweep_iterations=0,
+    )  # fmt: skip
+    q_hat, p_hat, gain, j = ctrl.plan(q0)
+    assert not bool(torch.isfinite(j).any()), j  # nothing converged in 0 iterations
+    h = model.policy.acting_hamiltonian
+    zero = solve_extremal(h, ctrl.terminal_cost, q0, ctrl._times(), max_iter=0)
+    p_init = model.policy.initial_costate(q0, True, ctrl.grid, ctrl.flow_kwargs)
+    fl = pmp_agents.flows.hamiltonian_flow(
+        h, q0, p_init, ctrl._times(), create_graph=False, **ctrl.flow_kwargs
+    )
+    flow = solve_extremal(h, ctrl.terminal_cost, q0, ctrl._times(), fl.q, fl.p, max_iter=0)
+    for i in range(q0.shape[0]):
+        pick = zero if zero.residual[i] <= flow.residual[i] else flow
+        assert torch.equal(q_hat[i], pick.q[i, :-1]) and torch.equal(gain[i], pick.gain[i, :-1])
+    assert bool((gain.abs().amax((1, 2, 3)) > 0).all())
+
+
 def test_load_refuses_other_grid_corrupted_and_foreign_zips(model, tmp_path):
     path = tmp_path / "npmp.zip"
     model.save(path)
