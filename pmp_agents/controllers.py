@@ -37,6 +37,13 @@ def model_running_cost(h, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     return h(q, p) - (p * h_p).sum(-1)
 
 
+def _rows_where(mask: torch.Tensor, new, old) -> tuple[torch.Tensor, ...]:
+    """Per batch row ``mask [B]``: the tensors of ``new`` where True, of ``old`` elsewhere."""
+    return tuple(
+        torch.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, o) for a, o in zip(new, old)
+    )
+
+
 class _Controller:
     """Shared parts: the grid, the model's control and one interval of the learned flow."""
 
@@ -140,20 +147,12 @@ class SweepFeedback(_Controller):
             fl = hamiltonian_flow(h, q0, p_init, times, create_graph=False, **self.flow_kwargs)
         flow_q = torch.nan_to_num(fl.q, nan=0.0).clamp(-1e6, 1e6)
         flow_p = torch.nan_to_num(fl.p, nan=0.0).clamp(-1e6, 1e6)
-        best = None
-        nearest = None  # (q, p, gain, residual) of the smallest residual, converged or not
+        best = nearest = None  # lowest converged Ĵ; smallest residual, converged or not
         for guess in ((None, None), (flow_q, flow_p)):
             ex = solve_extremal(
                 h, self.terminal_cost, q0, times, *guess, max_iter=self.sweep_iterations
             )
             res = torch.where(torch.isfinite(ex.residual), ex.residual, math.inf)
-            if nearest is None:
-                nearest = [ex.q, ex.p, ex.gain, res]
-            else:
-                closer = res < nearest[3]
-                for i, new in enumerate((ex.q, ex.p, ex.gain, res)):
-                    shape = (-1,) + (1,) * (new.ndim - 1)
-                    nearest[i] = torch.where(closer.reshape(shape), new, nearest[i])
             with torch.no_grad():
                 qm = 0.5 * (ex.q[:, 1:] + ex.q[:, :-1]).reshape(-1, n)
                 pm = 0.5 * (ex.p[:, 1:] + ex.p[:, :-1]).reshape(-1, n)
@@ -161,23 +160,18 @@ class SweepFeedback(_Controller):
                 j = run + self.terminal_cost(ex.q[:, -1])
             j = torch.where(ex.converged & torch.isfinite(j), j, torch.full_like(j, math.inf))
             if best is None:
-                best = [ex.q, ex.p, ex.gain, j]
+                best, nearest = (ex.q, ex.p, ex.gain, j), (ex.q, ex.p, ex.gain, res)
             else:
-                better = j < best[3]
-                for i, new in enumerate((ex.q, ex.p, ex.gain, j)):
-                    shape = (-1,) + (1,) * (new.ndim - 1)
-                    best[i] = torch.where(better.reshape(shape), new, best[i])
-        q_hat, p_hat, gain, j = best
-        failed = ~torch.isfinite(j)
-        if bool(failed.any()):
-            stalled = failed & torch.isfinite(nearest[3])
-            q_hat = torch.where(stalled[:, None, None], nearest[0], q_hat)
-            p_hat = torch.where(stalled[:, None, None], nearest[1], p_hat)
-            gain = torch.where(stalled[:, None, None, None], nearest[2], gain)
-            lost = failed & ~stalled
-            q_hat = torch.where(lost[:, None, None], flow_q, q_hat)
-            p_hat = torch.where(lost[:, None, None], flow_p, p_hat)
-            gain = torch.where(lost[:, None, None, None], torch.zeros_like(gain), gain)
+                best = _rows_where(j < best[3], (ex.q, ex.p, ex.gain, j), best)
+                nearest = _rows_where(res < nearest[3], (ex.q, ex.p, ex.gain, res), nearest)
+        failed = ~torch.isfinite(best[3])
+        stalled = failed & torch.isfinite(nearest[3])
+        q_hat, p_hat, gain, _ = _rows_where(stalled, nearest, best)
+        lost = failed & ~stalled
+        q_hat, p_hat, gain = _rows_where(
+            lost, (flow_q, flow_p, torch.zeros_like(gain)), (q_hat, p_hat, gain)
+        )
+        j = best[3]
         nodes = torch.arange(self.num_steps - k0) * s
         return q_hat[:, nodes], p_hat[:, nodes], gain[:, nodes], j
 
