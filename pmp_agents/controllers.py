@@ -152,7 +152,6 @@ class SweepFeedback(_Controller):
             ex = solve_extremal(
                 h, self.terminal_cost, q0, times, *guess, max_iter=self.sweep_iterations
             )
-            res = torch.where(torch.isfinite(ex.residual), ex.residual, math.inf)
             with torch.no_grad():
                 qm = 0.5 * (ex.q[:, 1:] + ex.q[:, :-1]).reshape(-1, n)
                 pm = 0.5 * (ex.p[:, 1:] + ex.p[:, :-1]).reshape(-1, n)
@@ -160,10 +159,12 @@ class SweepFeedback(_Controller):
                 j = run + self.terminal_cost(ex.q[:, -1])
             j = torch.where(ex.converged & torch.isfinite(j), j, torch.full_like(j, math.inf))
             if best is None:
-                best, nearest = (ex.q, ex.p, ex.gain, j), (ex.q, ex.p, ex.gain, res)
+                best, nearest = (ex.q, ex.p, ex.gain, j), (ex.q, ex.p, ex.gain, ex.residual)
             else:
                 best = _rows_where(j < best[3], (ex.q, ex.p, ex.gain, j), best)
-                nearest = _rows_where(res < nearest[3], (ex.q, ex.p, ex.gain, res), nearest)
+                nearest = _rows_where(
+                    ex.residual < nearest[3], (ex.q, ex.p, ex.gain, ex.residual), nearest
+                )
         failed = ~torch.isfinite(best[3])
         stalled = failed & torch.isfinite(nearest[3])
         q_hat, p_hat, gain, _ = _rows_where(stalled, nearest, best)
