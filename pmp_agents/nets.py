@@ -96,6 +96,96 @@ def _pull_back(linears, derivs, g: torch.Tensor) -> torch.Tensor:
     return g
 
 
+def _autograd_grad_hess(
+    fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(∇fn [P, d], ∇²fn [P, d, d])`` at ``x [P, d]`` for a row-wise ``fn: [P, d] -> [P]``
+    by autograd (detached): one backward pass per Hessian row serves the whole batch, and
+    an ``fn`` affine in ``x`` has a zero Hessian."""
+    d = x.shape[1]
+    with torch.enable_grad():
+        xx = x.detach().requires_grad_(True)
+        val = fn(xx)
+        if not val.requires_grad:  # fn does not depend on x
+            return torch.zeros_like(x), torch.zeros(*x.shape, d, dtype=x.dtype)
+        (grad,) = torch.autograd.grad(val.sum(), xx, create_graph=True, allow_unused=True)
+        if grad is None:
+            return torch.zeros_like(x), torch.zeros(*x.shape, d, dtype=x.dtype)
+        rows = []
+        for i in range(d):
+            row = None
+            if grad.requires_grad:
+                (row,) = torch.autograd.grad(
+                    grad[:, i].sum(), xx, retain_graph=i < d - 1, allow_unused=True
+                )
+            rows.append(torch.zeros_like(xx) if row is None else row)
+    return grad.detach(), torch.stack(rows, 1).detach()
+
+
+def _activation_second_derivative(act: nn.Module, a: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """``act''(a)`` given the pre-activation ``a`` and ``z = act(a)``."""
+    if isinstance(act, nn.Tanh):
+        return -2.0 * z * (1.0 - z * z)
+    if isinstance(act, nn.Softplus):
+        s = torch.sigmoid(a * act.beta)
+        return act.beta * s * (1.0 - s)
+    if isinstance(act, nn.ELU):
+        return torch.where(a > 0, torch.zeros_like(a), z + act.alpha)
+    if isinstance(act, nn.ReLU):
+        return torch.zeros_like(a)
+    raise TypeError(f"no second derivative known for activation {type(act).__name__}.")
+
+
+def _jacobian_pass(seq: nn.Sequential, x: torch.Tensor, in_scale: torch.Tensor):
+    """Run an :func:`mlp` up to its last linear layer with forward-mode Jacobians.
+
+    The net's input is ``x``, with ``∂x/∂y = diag(in_scale)`` for the caller's variable ``y``.
+
+    :return: ``(linears, d1, d2, jac_pre, z, jac_z)``: the linear layers; ``act'`` and
+        ``act''`` of each hidden layer ``[B, H_l]``; ``∂a_l/∂y`` of each hidden
+        pre-activation (``[H_1, d]`` for the first, the same for every row, then
+        ``[B, H_l, d]``); the last hidden activation ``z [B, H]`` (the input of
+        ``linears[-1]``) and ``∂z/∂y [B, H, d]``.
+    """
+    layers = list(seq)
+    linears = [mod for mod in layers if isinstance(mod, nn.Linear)]
+    acts = [mod for mod in layers if not isinstance(mod, nn.Linear)]
+    d1, d2, jac_pre = [], [], []
+    z, jac_z = x, None
+    for lin, act in zip(linears[:-1], acts):
+        pre = torch.nn.functional.linear(z, lin.weight, lin.bias)
+        jac = lin.weight * in_scale if jac_z is None else lin.weight @ jac_z
+        z = act(pre)
+        d1.append(_activation_derivative(act, pre, z))
+        d2.append(_activation_second_derivative(act, pre, z))
+        jac_pre.append(jac)
+        jac_z = d1[-1][..., None] * jac
+    if jac_z is None:  # no hidden layer
+        jac_z = torch.diag(in_scale).expand(x.shape[0], -1, -1)
+    return linears, d1, d2, jac_pre, z, jac_z
+
+
+def _weighted_hessian(linears, d1, d2, jac_pre, w: torch.Tensor, dim: int) -> torch.Tensor:
+    """``∇²_y (w · MLP) [B, d, d]`` for a cotangent ``w [B, k]`` held fixed at the output.
+
+    The linear layers have no curvature, so the Hessian is
+    ``Σ_l (∂a_l/∂y)ᵀ diag(act''(a_l) ⊙ δ_l) ∂a_l/∂y``, ``δ_l`` the cotangent at the
+    activation ``z_l`` (backpropagated from ``w``).
+    """
+    delta = w @ linears[-1].weight
+    hess = torch.zeros(w.shape[0], dim, dim, dtype=w.dtype)
+    for lin, a1, a2, jac in zip(
+        reversed(linears[:-1]), reversed(d1), reversed(d2), reversed(jac_pre)
+    ):
+        c = a2 * delta  # [B, H]
+        if jac.ndim == 2:  # the first layer: the same Jacobian for every row
+            hess = hess + (jac.T * c[:, None, :]) @ jac
+        else:
+            hess = hess + jac.transpose(1, 2) @ (c[..., None] * jac)
+        delta = (delta * a1) @ lin.weight
+    return hess
+
+
 class _Scaled(nn.Module):
     """Holds the fixed normalisation buffers of a net."""
 
@@ -156,6 +246,21 @@ class HamiltonianNet(_Scaled):
         g = _pull_back(linears, derivs, linears[-1].weight.expand(x.shape[0], -1))
         n = self.state_dim
         return self.h_scale * g[:, :n] / self.q_scale, self.h_scale * g[:, n:] / self.p_scale
+
+    @torch.no_grad()
+    def grad_hess(self, q: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(∇h [B, 2n], ∇²h [B, 2n, 2n])`` in ``z = (q, p)``, in closed form (no graph).
+
+        Equal to autograd's Hessian of :meth:`forward` (tested) at the cost of one
+        forward-mode pass instead of ``2n`` backward passes; the Newton sweep of
+        :mod:`pmp_agents.sweep` uses it.
+        """
+        x = torch.cat([(q - self.q_shift) / self.q_scale, p / self.p_scale], dim=-1)
+        in_scale = torch.cat([1.0 / self.q_scale, 1.0 / self.p_scale]).to(x.dtype)
+        linears, d1, d2, jac_pre, _, _ = _jacobian_pass(self.net, x, in_scale)
+        w = self.h_scale.to(x.dtype).expand(x.shape[0], 1)
+        grad = _pull_back(linears, d1, w @ linears[-1].weight) * in_scale
+        return grad, _weighted_hessian(linears, d1, d2, jac_pre, w, x.shape[1])
 
 
 class AdjointNet(_Scaled):
@@ -395,6 +500,17 @@ class ControlAffineHamiltonianNet(_Scaled):
         """The model's own minimiser ``u(q, p) [B, m]``."""
         return self._value(q, p)[3]
 
+    def _cotangent(self, p: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``∂h/∂out [B, k]`` of the MLP output at fixed ``(p, u)`` (envelope theorem): ``p``
+        on the ``a`` head, ``p uᵀ`` on the ``B`` head, ``1`` on a learned ``l₀`` head."""
+        n, m = self.state_dim, self.control_dim
+        co_a = p * self.drift_scale
+        co_b = (p[:, :, None] * u[:, None, :]) * self.input_scale[:, None]
+        parts = [co_a, co_b.reshape(-1, n * m)]
+        if not self.declared_cost:
+            parts.append(self.cost_scale.to(p.dtype).expand(p.shape[0], 1))
+        return torch.cat(parts, 1)
+
     def gradients(self, q: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(∂h/∂q, ∂h/∂p)`` with ordinary differentiable ops (one autograd level).
 
@@ -402,7 +518,6 @@ class ControlAffineHamiltonianNet(_Scaled):
         the inner minimum's derivative in ``b`` is ``u``), the q-Jacobians by explicit
         backpropagation through the MLP. Equal to autograd of :meth:`forward` (tested).
         """
-        n, m = self.state_dim, self.control_dim
         x = (q - self.q_shift) / self.q_scale
         linears, derivs, z = _hidden_pass(self.body, x)
         out = torch.nn.functional.linear(z, linears[-1].weight, linears[-1].bias)
@@ -412,19 +527,73 @@ class ControlAffineHamiltonianNet(_Scaled):
         b = torch.einsum("bnm,bn->bm", b_mat, p)
         u = self._control(b)
         h_p = a + torch.einsum("bnm,bm->bn", b_mat, u)
-        # cotangent of the MLP output for ∂h/∂q
-        co_a = p * self.drift_scale
-        co_b = (p[:, :, None] * u[:, None, :]) * self.input_scale[:, None]
-        parts = [co_a, co_b.reshape(-1, n * m)]
-        if not self.declared_cost:
-            parts.append(self.cost_scale.expand(q.shape[0], 1))
-        co = torch.cat(parts, 1)
+        co = self._cotangent(p, u)
         g = _pull_back(linears, derivs, co @ linears[-1].weight) / self.q_scale
         if self.skip is not None:
             g = g + (co @ self.skip.weight) / self.skip_scale
         if self.declared_cost:
             g = g + self._l0_grad(q)
         return g, h_p
+
+    @torch.no_grad()
+    def grad_hess(self, q: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(∇h [B, 2n], ∇²h [B, 2n, 2n])`` in ``z = (q, p)``, in closed form (no graph).
+
+        With ``b = B(q)ᵀp``, ``u = clip(−b/2R)`` and ``d = ∂u/∂b`` (``−1/2R`` inside the box,
+        ``0`` where clipped), ``C = ∂b/∂q [B, m, n]`` and ``U = Σⱼ uⱼ ∂B₍:ⱼ₎/∂q``:
+
+            h_pp = B diag(d) Bᵀ,   ∂h_p/∂q = J_a + U + B diag(d) C,
+            h_qq = ∇²(pᵀa + Σᵢⱼ pᵢuⱼBᵢⱼ + l₀)|_{p,u fixed} + Cᵀ diag(d) C.
+
+        Equal to autograd's Hessian of :meth:`forward` (tested) away from the box's edges,
+        at the cost of one forward-mode pass instead of ``2n`` backward passes; the Newton
+        sweep of :mod:`pmp_agents.sweep` uses it. The declared ``l₀`` (a user's formula)
+        is differentiated by autograd.
+        """
+        n, m = self.state_dim, self.control_dim
+        dtype = q.dtype
+        x = (q - self.q_shift) / self.q_scale
+        in_scale = (1.0 / self.q_scale).to(dtype)
+        linears, d1, d2, jac_pre, z, jac_z = _jacobian_pass(self.body, x, in_scale)
+        w_last = linears[-1].weight
+        out = torch.nn.functional.linear(z, w_last, linears[-1].bias)
+        if self.skip is not None:
+            out = out + self.skip((q - self.q_shift) / self.skip_scale)
+        a, b_mat = self._dynamics_heads(out)
+        b = torch.einsum("bnm,bn->bm", b_mat, p)
+        u_free = -0.5 * b / self.control_weights
+        u = torch.maximum(torch.minimum(u_free, self.control_high), self.control_low)
+        inside = (u_free > self.control_low) & (u_free < self.control_high)
+        d = torch.where(inside, -0.5 / self.control_weights, torch.zeros_like(u_free))
+        # Jacobians of the heads in q, contracted through the last layer (never [B, n, m, n])
+        w_a = w_last[:n] * self.drift_scale[:, None]  # [n, H]
+        w_b = w_last[n : n + n * m].reshape(n, m, -1) * self.input_scale[:, None, None]
+        jac_a = w_a @ jac_z  # [B, n, n]
+        c_mat = torch.einsum("bi,ijh->bjh", p, w_b) @ jac_z  # ∂b/∂q [B, m, n]
+        u_mat = torch.einsum("bj,ijh->bih", u, w_b) @ jac_z  # [B, n, n]
+        if self.skip is not None:
+            w_s = self.skip.weight / self.skip_scale  # [k, n]
+            s_b = w_s[n : n + n * m].reshape(n, m, n) * self.input_scale[:, None, None]
+            jac_a = jac_a + w_s[:n] * self.drift_scale[:, None]
+            c_mat = c_mat + torch.einsum("bi,ijk->bjk", p, s_b)
+            u_mat = u_mat + torch.einsum("bj,ijk->bik", u, s_b)
+        co = self._cotangent(p, u)  # the heads' curvature is taken with p, u held fixed
+        h_q = _pull_back(linears, d1, co @ w_last) / self.q_scale
+        if self.skip is not None:
+            h_q = h_q + co @ w_s
+        h_qq = _weighted_hessian(linears, d1, d2, jac_pre, co, n)
+        if self.declared_cost:
+            l0_grad, l0_hess = _autograd_grad_hess(self._l0, q)
+            h_q, h_qq = h_q + l0_grad, h_qq + l0_hess
+        h_p = a + torch.einsum("bnm,bm->bn", b_mat, u)
+        bd = b_mat * d[:, None, :]  # B diag(d) [B, n, m]
+        h_pp = bd @ b_mat.transpose(1, 2)
+        h_pq = jac_a + u_mat + bd @ c_mat  # ∂h_p/∂q [B, n, n]
+        h_qq = h_qq + c_mat.transpose(1, 2) @ (d[:, :, None] * c_mat)
+        hess = torch.cat(
+            [torch.cat([h_qq, h_pq.transpose(1, 2)], 2), torch.cat([h_pq, h_pp], 2)], 1
+        )
+        return torch.cat([h_q, h_p], 1), hess
 
     def _l0_grad(self, q: torch.Tensor) -> torch.Tensor:
         """``∇l₀(q) [B, n]`` of the declared cost, differentiable where ``q`` carries a

@@ -36,6 +36,8 @@ from dataclasses import dataclass
 
 import torch
 
+from pmp_agents.nets import _autograd_grad_hess
+
 __all__ = ["Extremal", "hamiltonian_hessian", "solve_extremal"]
 
 Hamiltonian = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -67,32 +69,27 @@ def _grad(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.
     return grad
 
 
-def _grad_hess(
-    fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(∇fn [P, d], ∇²fn [P, d, d])`` at ``x [P, d]`` for a row-wise ``fn`` (detached).
-
-    Rows are independent, so one backward pass per Hessian row serves the whole batch; an
-    ``fn`` affine in ``x`` has a zero Hessian.
-    """
-    d = x.shape[1]
-    with torch.enable_grad():
-        xx = x.detach().requires_grad_(True)
-        (grad,) = torch.autograd.grad(fn(xx).sum(), xx, create_graph=True)
-        rows = []
-        for i in range(d):
-            row = None
-            if grad.requires_grad:
-                (row,) = torch.autograd.grad(
-                    grad[:, i].sum(), xx, retain_graph=i < d - 1, allow_unused=True
-                )
-            rows.append(torch.zeros_like(xx) if row is None else row)
-    return grad.detach(), torch.stack(rows, 1).detach()
-
-
 def _of_z(h: Hamiltonian, n: int) -> Callable[[torch.Tensor], torch.Tensor]:
     """``h`` as a function of ``z = (q, p) [P, 2n]``."""
     return lambda z: h(z[:, :n], z[:, n:])
+
+
+def _h_grad(h: Hamiltonian, z: torch.Tensor, n: int) -> torch.Tensor:
+    """``∇h(z) [P, 2n]`` (detached): the net's own closed-form gradients where it has
+    them (the NeuralPMP nets), else autograd."""
+    if hasattr(h, "gradients"):
+        with torch.no_grad():
+            h_q, h_p = h.gradients(z[:, :n], z[:, n:])
+        return torch.cat([h_q, h_p], 1)
+    return _grad(_of_z(h, n), z)
+
+
+def _h_grad_hess(h: Hamiltonian, z: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(∇h [P, 2n], ∇²h [P, 2n, 2n])`` (detached): the net's closed form where it has
+    one (``h.grad_hess``, one forward-mode pass), else ``2n`` backward passes of autograd."""
+    if hasattr(h, "grad_hess"):
+        return h.grad_hess(z[:, :n], z[:, n:])
+    return _autograd_grad_hess(_of_z(h, n), z)
 
 
 def hamiltonian_hessian(
@@ -100,13 +97,13 @@ def hamiltonian_hessian(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradient and Hessian of ``h`` with respect to ``z = (q, p)``.
 
-    :param h: ``h(q [P, n], p [P, n]) -> [P]``, twice differentiable.
+    :param h: ``h(q [P, n], p [P, n]) -> [P]``, twice differentiable; a NeuralPMP net's
+        closed-form ``h.grad_hess`` is used where it has one.
     :param q: ``[P, n]``.
     :param p: ``[P, n]``.
-    :return: ``(∇h [P, 2n], ∇²h [P, 2n, 2n])`` (detached); rows ``P`` are independent, so
-        one backward pass per Hessian row serves the whole batch.
+    :return: ``(∇h [P, 2n], ∇²h [P, 2n, 2n])`` (detached); rows ``P`` are independent.
     """
-    return _grad_hess(_of_z(h, q.shape[1]), torch.cat([q, p], 1))
+    return _h_grad_hess(h, torch.cat([q, p], 1), q.shape[1])
 
 
 def _midpoints(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
@@ -126,7 +123,7 @@ def _step_residual(q, p, grad, tau) -> torch.Tensor:
 def _residuals(h, terminal_cost, q, p, tau):
     """Discrete residuals ``r [B, M, 2n]`` and terminal residual ``p_M − ∇g(q_M) [B, n]``."""
     b, m1, n = q.shape
-    grad = _grad(_of_z(h, n), _midpoints(q, p)).reshape(b, m1 - 1, 2 * n)
+    grad = _h_grad(h, _midpoints(q, p), n).reshape(b, m1 - 1, 2 * n)
     return _step_residual(q, p, grad, tau), p[:, -1] - _grad(terminal_cost, q[:, -1])
 
 
@@ -135,20 +132,21 @@ def _max_abs(r: torch.Tensor, r_t: torch.Tensor) -> torch.Tensor:
     return torch.where(torch.isfinite(out), out, torch.full_like(out, torch.inf))
 
 
-def _linearise(hamiltonian, terminal_cost, q, p, tau, eye, jmat):
+def _linearise(hamiltonian, terminal_cost, q, p, tau, eye):
     """Residuals, the linearised steps and the backward Riccati sweep at ``(q, p) [B, M+1, n]``
     (one Newton iteration's left-hand side): ``(r, r_t, residual, S, v, Φ, c, singular)``;
     rows whose sweep broke down get ``S = v = 0`` and an infinite residual."""
     b, m1, n = q.shape
     m, dtype = m1 - 1, q.dtype
-    grad, hess = _grad_hess(_of_z(hamiltonian, n), _midpoints(q, p))
+    grad, hess = _h_grad_hess(hamiltonian, _midpoints(q, p), n)
     hess = hess.reshape(b, m, 2 * n, 2 * n)
     r = _step_residual(q, p, grad.reshape(b, m, 2 * n), tau)
-    g_t, g_tt = _grad_hess(terminal_cost, q[:, -1])
+    g_t, g_tt = _autograd_grad_hess(terminal_cost, q[:, -1])
     r_t = p[:, -1] - g_t
     residual = _max_abs(r, r_t)
     # linearised step: (I − τ/2 𝕁H) δz_{j+1} = (I + τ/2 𝕁H) δz_j − r_j
-    jh = (jmat @ hess) * (0.5 * tau)[None, :, None, None]
+    # 𝕁H by a block swap (𝕁 = [[0, I], [−I, 0]]), not a [2n, 2n] matmul per node
+    jh = torch.cat([hess[..., n:, :], -hess[..., :n, :]], -2) * (0.5 * tau)[None, :, None, None]
     lhs = eye - jh
     sol, info = torch.linalg.solve_ex(lhs, torch.cat([eye + jh, -r[..., None]], -1))
     singular = (info != 0).any(1)  # [B]: a step's linearisation is singular
@@ -251,9 +249,6 @@ def solve_extremal(
     q[:, 0] = q0
     tau = times[1:] - times[:-1]
     eye = torch.eye(2 * n, dtype=dtype)
-    jmat = torch.zeros(2 * n, 2 * n, dtype=dtype)
-    jmat[:n, n:] = torch.eye(n, dtype=dtype)
-    jmat[n:, :n] = -torch.eye(n, dtype=dtype)
 
     gain = torch.zeros(b, m + 1, n, n, dtype=dtype)
     residual = torch.full((b,), torch.inf, dtype=dtype)
@@ -266,7 +261,7 @@ def solve_extremal(
         iterations = it
         qa, pa = q[active], p[active]
         r, r_t, res_a, s_mat, v, phi, c, singular = _linearise(
-            hamiltonian, terminal_cost, qa, pa, tau, eye, jmat
+            hamiltonian, terminal_cost, qa, pa, tau, eye
         )
         gain[active], residual[active] = s_mat, res_a
         going = res_a > tol

@@ -93,10 +93,12 @@ def test_running_cost_is_integrated():
     assert abs(float(fl.cost[0, -1]) - 0.5) < 1e-12
 
 
-def test_analytic_gradients_equal_autograd():
+def _nets_with_closed_forms():
+    """Every kind of NeuralPMP h net, with non-trivial scales, skips and a declared l₀."""
     torch.manual_seed(1)
     nets = [
         HamiltonianNet(3, (8, 16, 32)).double(),
+        HamiltonianNet(2, (8, 8), activation="elu").double(),
         HamiltonianNet(2, (8,), activation="softplus").double(),
         ControlAffineHamiltonianNet(
             4, 1, (16, 16), control_weights=(0.5,), control_low=(-1.0,), control_high=(1.0,)
@@ -125,6 +127,16 @@ def test_analytic_gradients_equal_autograd():
     for net in nets:
         n = net.state_dim
         net.set_scales(torch.randn(n), torch.rand(n) + 0.5, torch.rand(n) + 0.5)
+        if isinstance(net, ControlAffineHamiltonianNet):
+            net.drift_scale.uniform_(0.5, 2.0)
+            net.input_scale.uniform_(0.5, 2.0)
+            net.cost_scale.fill_(1.7)
+    return nets
+
+
+def test_analytic_gradients_equal_autograd():
+    for net in _nets_with_closed_forms():
+        n = net.state_dim
         q, p = torch.randn(7, n), 3 * torch.randn(7, n)
         x = torch.cat([q, p], 1).requires_grad_(True)
         (g,) = torch.autograd.grad(net(x[:, :n], x[:, n:]).sum(), x)
@@ -134,6 +146,26 @@ def test_analytic_gradients_equal_autograd():
         vq, vp = hamiltonian_vector_field(net, q, p, create_graph=False, gradient="autograd")
         wq, wp = hamiltonian_vector_field(net, q, p, create_graph=False, gradient="analytic")
         assert torch.allclose(vq, wq, atol=1e-12) and torch.allclose(vp, wp, atol=1e-12)
+
+
+def test_closed_form_hessians_equal_autograd():
+    """``grad_hess`` (one forward-mode pass, used by the Newton sweep) is autograd's
+    gradient and Hessian, with controls both inside the box and clipped."""
+    for net in _nets_with_closed_forms():
+        n = net.state_dim
+        q, p = torch.randn(40, n), torch.randn(40, n)
+        z = torch.cat([q, p], 1).requires_grad_(True)
+        (g,) = torch.autograd.grad(net(z[:, :n], z[:, n:]).sum(), z, create_graph=True)
+        hess = torch.stack([torch.autograd.grad(g[:, i].sum(), z, retain_graph=True)[0]
+                            for i in range(2 * n)], 1)  # fmt: skip
+        grad_c, hess_c = net.grad_hess(q, p)
+        assert not grad_c.requires_grad and not hess_c.requires_grad
+        assert torch.allclose(grad_c, g.detach(), atol=1e-11)
+        assert torch.allclose(hess_c, hess, atol=1e-10), float((hess_c - hess).abs().max())
+        if isinstance(net, ControlAffineHamiltonianNet):
+            u = net.control(q, p)
+            at_edge = (u == net.control_low) | (u == net.control_high)
+            assert bool(at_edge.any()) and not bool(at_edge.all())  # both branches tested
 
 
 def test_flow_gradient_gradcheck_and_adjoint_agree():

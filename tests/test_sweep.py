@@ -196,3 +196,24 @@ def test_bad_inputs_are_rejected():
         solve_extremal(
             _lqr_h, _lqr_g, q0, torch.linspace(0, 1, 3), torch.zeros(2, 5, 2), torch.zeros(2, 5, 2)
         )
+
+
+def test_closed_form_hessian_path_solves_as_autograd_does():
+    """A net with ``grad_hess``/``gradients`` (the closed-form path) and the same net behind
+    a plain function (autograd's 2n backward passes) give the same extremal and gains."""
+    from pmp_agents.nets import ControlAffineHamiltonianNet
+
+    torch.manual_seed(3)
+    net = ControlAffineHamiltonianNet(
+        2, 1, (16, 16), control_weights=(0.5,), control_low=(-3.0,), control_high=(3.0,)
+    ).double()
+    with torch.no_grad():
+        for prm in net.parameters():
+            prm.mul_(0.3)
+    q0 = 0.5 * torch.randn(6, 2, dtype=torch.float64)
+    times = torch.linspace(0.0, 1.0, 21, dtype=torch.float64)
+    fast = solve_extremal(net, _lqr_g, q0, times)
+    slow = solve_extremal(lambda q, p: net(q, p), _lqr_g, q0, times)
+    assert bool(fast.converged.all()) and bool(slow.converged.all())
+    assert torch.allclose(fast.q, slow.q, atol=1e-10) and torch.allclose(fast.p, slow.p, atol=1e-10)
+    assert torch.allclose(fast.gain, slow.gain, atol=1e-8)
