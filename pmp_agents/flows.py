@@ -37,6 +37,7 @@ __all__ = [
     "SOLVERS",
     "ODE_METHODS",
     "FlowResult",
+    "ControlRunningCost",
     "GRADIENT_METHODS",
     "hamiltonian_vector_field",
     "hamiltonian_flow",
@@ -50,6 +51,26 @@ SOLVERS = ("rk4", "odeint", "odeint_adjoint")
 Hamiltonian = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 #: ``c(q [B, n], p [B, n]) -> [B]``: a running cost integrated along the flow
 RunningCost = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class ControlRunningCost:
+    """The running cost ``c(q, p) = l(q, u(q, p))`` of a control rule ``u``.
+
+    A :data:`RunningCost` like any other. When ``control`` is the flow's own net's
+    ``h.control`` and the net has ``gradients_and_control`` (the structured NeuralPMP net),
+    the flow takes ``u`` from the pass that computes the vector field instead of running
+    the net a second time (same numbers).
+
+    :param cost: ``l(q [B, n], u [B, m]) -> [B]``.
+    :param control: ``u(q [B, n], p [B, n]) -> [B, m]``.
+    """
+
+    cost: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    control: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+    def __call__(self, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        return self.cost(q, self.control(q, p))
 
 
 def _torchdiffeq_methods() -> tuple[str, ...]:
@@ -172,15 +193,31 @@ class _FlowField(nn.Module):
         self.create_graph = create_graph
         self.gradient = gradient
 
+    def _fused(self) -> bool:
+        """The running cost's control is ``h``'s own and ``h`` returns it with its field."""
+        rc, h = self.running_cost, self._h
+        return (
+            isinstance(rc, ControlRunningCost)
+            and self.gradient != "autograd"
+            and hasattr(h, "gradients_and_control")
+            and rc.control == getattr(h, "control", None)
+        )
+
     def forward(self, t: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         n = self.n
         create = self.create_graph and torch.is_grad_enabled()
-        dq, dp = hamiltonian_vector_field(
-            self._h, y[..., :n], y[..., n : 2 * n], create, self.gradient
-        )
+        q, p = y[..., :n], y[..., n : 2 * n]
+        if self.running_cost is not None and self._fused():
+            if create:
+                hq, hp, u = self._h.gradients_and_control(q, p)
+            else:
+                with torch.no_grad():
+                    hq, hp, u = self._h.gradients_and_control(q.detach(), p.detach())
+            return torch.cat([hp, -hq, self.running_cost.cost(q, u).unsqueeze(-1)], dim=-1)
+        dq, dp = hamiltonian_vector_field(self._h, q, p, create, self.gradient)
         parts = [dq, dp]
         if self.running_cost is not None:
-            parts.append(self.running_cost(y[..., :n], y[..., n : 2 * n]).unsqueeze(-1))
+            parts.append(self.running_cost(q, p).unsqueeze(-1))
         return torch.cat(parts, dim=-1)
 
 

@@ -518,6 +518,14 @@ class ControlAffineHamiltonianNet(_Scaled):
         the inner minimum's derivative in ``b`` is ``u``), the q-Jacobians by explicit
         backpropagation through the MLP. Equal to autograd of :meth:`forward` (tested).
         """
+        h_q, h_p, _ = self.gradients_and_control(q, p)
+        return h_q, h_p
+
+    def gradients_and_control(
+        self, q: torch.Tensor, p: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(∂h/∂q [B, n], ∂h/∂p [B, n], u [B, m])``: :meth:`gradients` and the
+        :meth:`control` that the same pass computes."""
         x = (q - self.q_shift) / self.q_scale
         linears, derivs, z = _hidden_pass(self.body, x)
         out = torch.nn.functional.linear(z, linears[-1].weight, linears[-1].bias)
@@ -533,7 +541,7 @@ class ControlAffineHamiltonianNet(_Scaled):
             g = g + (co @ self.skip.weight) / self.skip_scale
         if self.declared_cost:
             g = g + self._l0_grad(q)
-        return g, h_p
+        return g, h_p, u
 
     @torch.no_grad()
     def grad_hess(self, q: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -9,6 +9,7 @@ from pmp_agents.flows import (
     GRADIENT_METHODS,
     ODE_METHODS,
     SOLVERS,
+    ControlRunningCost,
     hamiltonian_flow,
     hamiltonian_vector_field,
     validate_solver,
@@ -166,6 +167,34 @@ def test_closed_form_hessians_equal_autograd():
             u = net.control(q, p)
             at_edge = (u == net.control_low) | (u == net.control_high)
             assert bool(at_edge.any()) and not bool(at_edge.all())  # both branches tested
+
+
+def test_running_cost_of_the_nets_own_control_is_fused_with_the_same_numbers():
+    """A :class:`ControlRunningCost` of ``h.control`` takes ``u`` from the field's pass;
+    the cost integral and the flow equal those of the unfused rule, with and without graph."""
+    net = _nets_with_closed_forms()[-1]  # structured, declared l₀, skip path
+    n = net.state_dim
+    q0, p0 = torch.randn(5, n), torch.randn(5, n)
+
+    def lq(q, u):
+        return (q * q).sum(1) + (u * u).sum(1)
+
+    calls = []  # the unfused control runs the net's body a second time; the fused one not
+    hook = net.body.register_forward_hook(lambda *_: calls.append(1))
+    for graph in (False, True):
+        out, runs = [], []
+        for control in (net.control, lambda q, p: net.control(q, p)):
+            calls.clear()
+            cost = ControlRunningCost(lq, control)
+            fl = hamiltonian_flow(net, q0, p0, [0.0, 0.1, 0.2], running_cost=cost,
+                                  create_graph=graph)  # fmt: skip
+            out.append(fl)
+            runs.append(len(calls))
+        assert runs == [0, 8]  # 2 RK4 steps x 4 stages
+        assert torch.equal(out[0].cost, out[1].cost) and torch.equal(out[0].p, out[1].p)
+        assert out[0].cost.requires_grad == graph
+    hook.remove()
+    assert ControlRunningCost(lq, net.control)(q0, p0).shape == (5,)
 
 
 def test_flow_gradient_gradcheck_and_adjoint_agree():

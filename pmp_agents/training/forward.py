@@ -72,8 +72,14 @@ class ForwardTrainer:
     def cost_of(self, net) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
         """``(q0, p0) -> Ĵ [B]``: the cost predicted along the flow of ``net``."""
 
-        def control(q, p):
-            return self.policy.control(q, p, net)
+        # the structured net's own control is what policy.control returns for it; passing
+        # the bound method lets the flow take u from its vector-field pass
+        if hasattr(net, "control"):
+            control = net.control
+        else:
+
+            def control(q, p):
+                return self.policy.control(q, p, net)
 
         def cost(q0: torch.Tensor, p0: torch.Tensor) -> torch.Tensor:
             j, _ = predicted_cost(

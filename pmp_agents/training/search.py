@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import torch
 
-from pmp_agents.flows import hamiltonian_flow
+from pmp_agents.flows import ControlRunningCost, hamiltonian_flow
 
 __all__ = ["CostSearch", "predicted_cost", "shooting"]
 
@@ -35,9 +35,7 @@ def predicted_cost(
     :return: ``(Ĵ [B], flow)``.
     """
 
-    def cost(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-        return running_cost(q, control(q, p))
-
+    cost = ControlRunningCost(running_cost, control)
     fl = hamiltonian_flow(
         net, q0, p0, grid, create_graph=create_graph, running_cost=cost, **flow_kwargs
     )
