@@ -67,3 +67,9 @@ def test_default_tune_space_names_valid_fields_and_its_corners_validate():
         for value in values:
             model = NeuralPMP("Pendulum-cont", seed=0, **{name: value})
             assert getattr(model.config, name, getattr(model, name, None)) == value
+
+
+def test_plan_timing_compares_the_two_hessians_on_the_same_states():
+    res = neural_pmp_speed.time_plan_hessians("Pendulum-cont", batch=4, repeats=1)
+    assert res["n"] == 2 and res["closed form s"] > 0 and res["autograd s"] > 0
+    assert res["max |dq|"] < 1e-8  # the two Hessians give the same plan

@@ -11,7 +11,12 @@ default thread count outside), ``torch threads`` (the guard disabled: torch uses
 (``torch.set_num_threads(1)`` and no guard, the reference). ``--busy`` repeats each row with
 a CPU-bound process (a Python busy loop) running beside it. Also the time of one
 differentiable flow (batch 32, the env's grid, the paper's MLP ``h``) with fixed-step RK4 vs
-``odeint`` / ``odeint_adjoint`` (torchdiffeq).
+``odeint`` / ``odeint_adjoint`` (torchdiffeq). ``--plan-envs`` times the acting plan (the
+Newton sweep of :mod:`pmp_agents.sweep`, the first ``predict`` of an episode) of the untrained
+default model with the nets' closed-form Hessian (``grad_hess``) and with autograd's ``2n``
+backward passes, on the same states:
+
+    python -m pmp_agents.benchmark.neural_pmp_speed --no-flows --rows --plan-envs LQR-n16 LQR-n32
 """
 
 from __future__ import annotations
@@ -104,6 +109,41 @@ def time_flow_solvers(env_id: str, repeats: int = 5) -> dict[str, float]:
     return out
 
 
+def time_plan_hessians(env_id: str, batch: int = 32, repeats: int = 2) -> dict[str, float]:
+    """Best-of-``repeats`` seconds of one acting plan on ``batch`` test states of the untrained
+    default model, with the closed-form and the autograd Hessian, and the largest difference
+    of their planned states."""
+    from pmp_agents import sweep
+    from pmp_agents.nets import _autograd_grad_hess
+
+    def autograd_grad_hess(h, z, n):
+        return _autograd_grad_hess(sweep._of_z(h, n), z)
+
+    def autograd_grad(h, z, n):
+        return sweep._grad(sweep._of_z(h, n), z)
+
+    torch.set_num_threads(1)
+    model = NeuralPMP(env_id, seed=0, verbose=0)
+    pb = model.problem
+    q0 = pb.sample_initial_states(batch, "test", np.random.default_rng(0))
+    out: dict[str, float] = {"n": pb.state_dim, "batch": batch}
+    plans = {}
+    for name in ("closed form", "autograd"):
+        with contextlib.ExitStack() as stack:
+            if name == "autograd":
+                stack.enter_context(mock.patch.object(sweep, "_h_grad_hess", autograd_grad_hess))
+                stack.enter_context(mock.patch.object(sweep, "_h_grad", autograd_grad))
+            best = float("inf")
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                plans[name] = model._controller.plan(q0)
+                best = min(best, time.perf_counter() - t0)
+        out[f"{name} s"] = best
+    out["ratio"] = out["autograd s"] / out["closed form s"]
+    out["max |dq|"] = float((plans["closed form"][0] - plans["autograd"][0]).abs().max())
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(
         prog="python -m pmp_agents.benchmark.neural_pmp_speed",
@@ -114,13 +154,18 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--env", default="Pendulum-cont")
     parser.add_argument("--presets", nargs="+", default=["ours"])
     parser.add_argument(
-        "--rows", nargs="+", default=["shipped", "torch threads", "1 thread"], help="see above"
+        "--rows", nargs="*", default=["shipped", "torch threads", "1 thread"], help="see above"
     )
     parser.add_argument("--busy", action="store_true", help="also with a CPU-bound process")
     parser.add_argument("--no-flows", action="store_true", help="skip the flow-solver timing")
+    parser.add_argument(
+        "--plan-envs", nargs="*", default=[], help="time the acting plan's Hessians on these ids"
+    )
     parser.add_argument("--json", default=None, help="write the numbers to this JSON file")
     args = parser.parse_args(argv)
-    result: dict = {"env": args.env, "load_avg_start": os.getloadavg(), "learn": {}, "flows": {}}
+    result: dict = {
+        "env": args.env, "load_avg_start": os.getloadavg(), "learn": {}, "flows": {}, "plans": {},
+    }  # fmt: skip
     for preset in args.presets:
         for busy in [False, True] if args.busy else [False]:
             for row in args.rows:
@@ -135,6 +180,15 @@ def main(argv: list[str] | None = None) -> dict:
         print("one differentiable flow, batch 32, 21 nodes (forward + backward):")
         for name, sec in flows.items():
             print(f"  {name:38s} {1000 * sec:8.1f} ms  ({sec / base:5.1f}x rk4)")
+    for env_id in args.plan_envs:
+        res = time_plan_hessians(env_id)
+        result["plans"][env_id] = res
+        print(
+            f"{env_id} (n = {res['n']}) acting plan of {res['batch']} states: closed-form "
+            f"Hessian {res['closed form s']:.2f} s, autograd {res['autograd s']:.2f} s "
+            f"({res['ratio']:.2f}x); max |dq| {res['max |dq|']:.1e}",
+            flush=True,
+        )
     result["load_avg_end"] = os.getloadavg()
     print(f"load average: start {result['load_avg_start']}, end {result['load_avg_end']}")
     if args.json:
