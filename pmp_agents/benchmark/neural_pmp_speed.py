@@ -161,6 +161,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--plan-envs", nargs="*", default=[], help="time the acting plan's Hessians on these ids"
     )
+    parser.add_argument("--plan-batch", type=int, default=32, help="states per timed plan")
+    parser.add_argument("--plan-repeats", type=int, default=2, help="best of this many plans")
     parser.add_argument("--json", default=None, help="write the numbers to this JSON file")
     args = parser.parse_args(argv)
     result: dict = {
@@ -181,7 +183,7 @@ def main(argv: list[str] | None = None) -> dict:
         for name, sec in flows.items():
             print(f"  {name:38s} {1000 * sec:8.1f} ms  ({sec / base:5.1f}x rk4)")
     for env_id in args.plan_envs:
-        res = time_plan_hessians(env_id)
+        res = time_plan_hessians(env_id, args.plan_batch, args.plan_repeats)
         result["plans"][env_id] = res
         print(
             f"{env_id} (n = {res['n']}) acting plan of {res['batch']} states: closed-form "

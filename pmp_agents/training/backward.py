@@ -10,7 +10,8 @@ evaluates no ``f``. Nothing ties ``h_λ`` to the true ``h`` between the two ends
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+from collections.abc import Callable, Iterator
 
 import torch
 
@@ -19,6 +20,20 @@ from pmp_agents.flows import hamiltonian_flow
 from pmp_agents.training.losses import regression_loss
 
 __all__ = ["BackwardTrainer"]
+
+
+@contextlib.contextmanager
+def _frozen(module: torch.nn.Module, enabled: bool) -> Iterator[None]:
+    """Build graphs without ``module``'s parameters (where it is not trained, autograd then
+    skips their gradients; the gradients of everything else are unchanged)."""
+    params = [prm for prm in module.parameters() if prm.requires_grad] if enabled else []
+    for prm in params:
+        prm.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for prm in params:
+            prm.requires_grad_(True)
 
 
 class BackwardTrainer:
@@ -68,10 +83,11 @@ class BackwardTrainer:
         mu, logvar = pol.encoder(y[:, :n], y[:, n:])
         z = mu + torch.exp(0.5 * logvar) * torch.randn_like(mu)
         q_hat_t, p_hat_t = pol.decoder(z)
-        back = hamiltonian_flow(
-            pol.decoder_hamiltonian, q_hat_t, p_hat_t, self.grid.flip(0), create_graph=True,
-            **self.flow_kwargs,
-        )  # fmt: skip
+        with _frozen(pol.decoder_hamiltonian, not cfg.train_decoder_hamiltonian):
+            back = hamiltonian_flow(
+                pol.decoder_hamiltonian, q_hat_t, p_hat_t, self.grid.flip(0), create_graph=True,
+                **self.flow_kwargs,
+            )  # fmt: skip
         x_hat = torch.cat([back.q[:, -1], back.p[:, -1]], 1)
         y_hat = torch.cat([q_hat_t, p_hat_t], 1)
         kind = cfg.loss_type
@@ -84,9 +100,6 @@ class BackwardTrainer:
         self.check_finite("the phase-2 (VAE) loss", loss)
         pol.optimizer_backward.zero_grad()
         loss.backward()
-        if not cfg.train_decoder_hamiltonian:  # h_λ stays h_θ: encoder/decoder only
-            for prm in pol.decoder_hamiltonian.parameters():
-                prm.grad = None
         pol.optimizer_backward.step()
         for name, value in terms.items():
             key = "train/kl" if name == "kl" else f"train/loss_{name}"
