@@ -96,6 +96,9 @@ class NeuralPMPConfig:
     :param act_sweep_substeps: midpoint nodes per interval of the acting sweep (None: the
         env's RK4 substeps).
     :param act_sweep_iterations: Newton iterations of the acting sweep.
+    :param act_continuation_steps: where neither start of the acting sweep converges, solve
+        again along this many initial states from a minimiser of the declared ``g`` to the
+        state, each warm-started from the last (continuation; 0: off).
     :param solver: ``"rk4"``, ``"odeint"`` or ``"odeint_adjoint"`` for training flows.
     :param solver_method: torchdiffeq method of the ``odeint`` solvers.
     :param substeps: RK4 steps per control interval of training flows.
@@ -136,6 +139,7 @@ class NeuralPMPConfig:
     control_mode: str = "sweep_feedback_midpoint"
     act_sweep_substeps: int | None = None
     act_sweep_iterations: int = 12
+    act_continuation_steps: int = 8
     solver: str = "rk4"
     solver_method: str | None = None
     substeps: int = 1
@@ -184,6 +188,7 @@ class NeuralPMPConfig:
         non_negative = (
             "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",
             "warmup_iterations", "backward_iterations", "hamiltonian_lr_outputs",
+            "act_continuation_steps",
         )  # fmt: skip
         for names, low in ((positive, 1), (non_negative, 0)):
             for name in names:

@@ -26,6 +26,7 @@ from collections.abc import Callable
 import torch
 
 from pmp_agents.flows import hamiltonian_flow
+from pmp_agents.nets import _autograd_grad_hess
 from pmp_agents.sweep import solve_extremal
 
 __all__ = ["CONTROLLERS", "OpenLoop", "SweepFeedback", "make_controller", "model_running_cost"]
@@ -105,12 +106,22 @@ class SweepFeedback(_Controller):
 
     :param sweep_substeps: implicit-midpoint nodes per control interval of the solve.
     :param sweep_iterations: Newton iterations at most.
+    :param continuation_steps: initial states of the continuation where no start converges
+        (0: none).
     """
 
-    def __init__(self, *args, sweep_substeps: int = 1, sweep_iterations: int = 12, **kw):
+    def __init__(
+        self,
+        *args,
+        sweep_substeps: int = 1,
+        sweep_iterations: int = 12,
+        continuation_steps: int = 8,
+        **kw,
+    ):
         super().__init__(*args, **kw)
         self.sweep_substeps = int(sweep_substeps)
         self.sweep_iterations = int(sweep_iterations)
+        self.continuation_steps = int(continuation_steps)
 
     @property
     def width(self) -> int:
@@ -123,15 +134,61 @@ class SweepFeedback(_Controller):
         inner = g[:-1, None] + (g[1:] - g[:-1])[:, None] * frac[None]
         return torch.cat([inner.reshape(-1), g[-1:]])
 
+    def _predicted_cost(self, h, ex, tau: torch.Tensor) -> torch.Tensor:
+        """``Ĵ = Σ τ l̂ + g(q̂_T) [B]`` of a solved extremal (midpoint rule on its grid)."""
+        b, n = ex.q.shape[0], ex.q.shape[2]
+        with torch.no_grad():
+            qm = 0.5 * (ex.q[:, 1:] + ex.q[:, :-1]).reshape(-1, n)
+            pm = 0.5 * (ex.p[:, 1:] + ex.p[:, :-1]).reshape(-1, n)
+            run = (model_running_cost(h, qm, pm).reshape(b, -1) * tau).sum(1)
+            return run + self.terminal_cost(ex.q[:, -1])
+
+    def _goal(self, q0: torch.Tensor) -> torch.Tensor:
+        """A minimiser of the declared ``g`` near ``q0 [B, n]``: damped Newton steps on the
+        user's formula (coordinates ``g`` does not depend on keep their value)."""
+        q = q0.clone()
+        eye = torch.eye(q0.shape[1], dtype=q0.dtype)
+        for _ in range(20):
+            grad, hess = _autograd_grad_hess(self.terminal_cost, q)
+            scale = 1e-6 * (1.0 + hess.diagonal(dim1=1, dim2=2).abs().amax(1))
+            step, info = torch.linalg.solve_ex(hess + scale[:, None, None] * eye, grad[..., None])
+            step = torch.where((info == 0)[:, None], step[..., 0], torch.zeros_like(q))
+            q = q - torch.nan_to_num(step, nan=0.0, posinf=0.0, neginf=0.0)
+            if float(grad.abs().max()) < 1e-10:
+                break
+        return torch.where(torch.isfinite(q), q, q0)
+
+    def _continuation(self, h, q0: torch.Tensor, times: torch.Tensor):
+        """The extremal from ``q0 [B, n]`` reached by continuation in the initial state:
+        solve from ``q_g + λ (q0 − q_g)`` for ``λ = 1/K … 1`` (``q_g`` a minimiser of ``g``,
+        ``K = continuation_steps``), each solve warm-started by the last, its path shifted
+        to the new start (the shift fading to zero at ``T``). The last solve's result."""
+        goal = self._goal(q0)
+        fade = torch.linspace(1.0, 0.0, times.numel(), dtype=q0.dtype)[None, :, None]
+        q_path = p_path = None
+        for k in range(1, self.continuation_steps + 1):
+            lam = k / self.continuation_steps
+            start = q0 if k == self.continuation_steps else goal + lam * (q0 - goal)
+            if q_path is not None:
+                q_path = q_path + (start - q_path[:, 0])[:, None] * fade
+            ex = solve_extremal(
+                h, self.terminal_cost, start, times, q_path, p_path,
+                max_iter=self.sweep_iterations,
+            )  # fmt: skip
+            q_path, p_path = ex.q, ex.p
+        return ex
+
     def plan(self, q0: torch.Tensor, k0: int = 0, deterministic: bool = True):
         """The extremal of the acting ``h`` from ``q0`` at ``t_{k0}`` and its gains.
 
         Newton with a Riccati sweep from two starts, the zero costate and the flow of
         ``P_φ(q0)``; per state the converged solution with the lowest predicted cost
-        ``Ĵ = Σ τ l̂ + g(q̂_T)`` wins. Where no start converges: the last iterate of the
-        start with the smallest residual and the gains of its last linearisation (a stalled
-        Newton iterate is still a path from ``q0`` with its feedback); where no start has a
-        finite residual, the open-loop flow of ``P_φ(q0)`` with zero gain.
+        ``Ĵ = Σ τ l̂ + g(q̂_T)`` wins. Where neither converges, continuation in the initial
+        state from a minimiser of ``g`` (:meth:`_continuation`). Where that does not
+        converge either: the last iterate of the start with the smallest residual and the
+        gains of its last linearisation (a stalled Newton iterate is still a path from
+        ``q0`` with its feedback); where no start has a finite residual, the open-loop flow
+        of ``P_φ(q0)`` with zero gain.
 
         :return: ``(q̂ [B, N−k0, n], p̂ [B, N−k0, n], S [B, N−k0, n, n], Ĵ [B])`` at the
             control times ``t_{k0} … t_{N−1}`` (``Ĵ`` inf where no start converged).
@@ -152,11 +209,7 @@ class SweepFeedback(_Controller):
             ex = solve_extremal(
                 h, self.terminal_cost, q0, times, *guess, max_iter=self.sweep_iterations
             )
-            with torch.no_grad():
-                qm = 0.5 * (ex.q[:, 1:] + ex.q[:, :-1]).reshape(-1, n)
-                pm = 0.5 * (ex.p[:, 1:] + ex.p[:, :-1]).reshape(-1, n)
-                run = (model_running_cost(h, qm, pm).reshape(b, -1) * tau).sum(1)
-                j = run + self.terminal_cost(ex.q[:, -1])
+            j = self._predicted_cost(h, ex, tau)
             j = torch.where(ex.converged & torch.isfinite(j), j, torch.full_like(j, math.inf))
             if best is None:
                 best, nearest = (ex.q, ex.p, ex.gain, j), (ex.q, ex.p, ex.gain, ex.residual)
@@ -166,6 +219,14 @@ class SweepFeedback(_Controller):
                     ex.residual < nearest[3], (ex.q, ex.p, ex.gain, ex.residual), nearest
                 )
         failed = ~torch.isfinite(best[3])
+        if bool(failed.any()) and self.continuation_steps > 0:
+            rows = torch.nonzero(failed)[:, 0]
+            ex = self._continuation(h, q0[rows], times)
+            j = self._predicted_cost(h, ex, tau)
+            ok = ex.converged & torch.isfinite(j)
+            for full, part in zip(best, (ex.q, ex.p, ex.gain, j)):
+                full[rows[ok]] = part[ok]
+            failed = ~torch.isfinite(best[3])
         stalled = failed & torch.isfinite(nearest[3])
         q_hat, p_hat, gain, _ = _rows_where(stalled, nearest, best)
         lost = failed & ~stalled
@@ -207,5 +268,6 @@ def make_controller(mode: str, policy, grid, terminal_cost, flow_kwargs, cfg, su
             policy, grid, terminal_cost, midpoint, flow_kwargs,
             sweep_substeps=cfg.act_sweep_substeps or substeps,
             sweep_iterations=cfg.act_sweep_iterations,
+            continuation_steps=cfg.act_continuation_steps,
         )  # fmt: skip
     return OpenLoop(policy, grid, terminal_cost, midpoint, flow_kwargs)

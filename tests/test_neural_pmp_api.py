@@ -217,6 +217,41 @@ def test_plan_without_convergence_keeps_the_nearest_iterate_and_its_gains(model)
     assert bool((gain.abs().amax((1, 2, 3)) > 0).all())
 
 
+def test_plan_where_no_start_converges_continues_from_the_goal(model, monkeypatch):
+    """Where both Newton starts fail, the plan solves along initial states from a minimiser
+    of ``g`` to ``q0``, each solve warm-started by the last, and keeps a converged result."""
+    from pmp_agents import controllers
+
+    q0 = model.problem.sample_initial_states(6, "test", np.random.default_rng(3))
+    ctrl = controllers.SweepFeedback(
+        model.policy, model._grid, model.problem.terminal_cost, True,
+        model._flow_kwargs(), sweep_substeps=1, continuation_steps=4,
+    )  # fmt: skip
+    direct = ctrl.plan(q0)
+    assert bool(torch.isfinite(direct[3]).all())  # this model's plans converge directly
+    goal = ctrl._goal(q0)
+    g_grad = torch.func.vmap(torch.func.grad(lambda q: model.problem.terminal_cost(q[None])[0]))
+    assert float(g_grad(goal).abs().max()) < 1e-8  # a stationary point of the declared g
+    starts, real = [], controllers.solve_extremal
+
+    def starts_fail(h, g, start, *args, **kwargs):
+        starts.append(start)
+        ex = real(h, g, start, *args, **kwargs)
+        if len(starts) <= 2:  # the zero-costate and P_φ starts report failure
+            ex.converged = torch.zeros_like(ex.converged)
+        return ex
+
+    monkeypatch.setattr(controllers, "solve_extremal", starts_fail)
+    q_hat, _, gain, j = ctrl.plan(q0)
+    assert len(starts) == 2 + 4
+    for k, start in enumerate(starts[2:], 1):  # goal + k/4 (q0 − goal)
+        assert torch.allclose(start, goal + (k / 4) * (q0 - goal))
+    assert bool(torch.isfinite(j).all()) and torch.equal(q_hat[:, 0], q0)
+    assert torch.allclose(j, direct[3], rtol=1e-6), (j, direct[3])  # the same extremal here
+    assert torch.allclose(q_hat, direct[0], atol=1e-6)
+    assert torch.allclose(gain, direct[2], atol=1e-5)
+
+
 def test_load_refuses_other_grid_corrupted_and_foreign_zips(model, tmp_path):
     path = tmp_path / "npmp.zip"
     model.save(path)
