@@ -191,7 +191,8 @@ class SweepFeedback(_Controller):
         of ``P_φ(q0)`` with zero gain.
 
         :return: ``(q̂ [B, N−k0, n], p̂ [B, N−k0, n], S [B, N−k0, n, n], Ĵ [B])`` at the
-            control times ``t_{k0} … t_{N−1}`` (``Ĵ`` inf where no start converged).
+            control times ``t_{k0} … t_{N−1}`` (``Ĵ`` inf where neither a start nor the
+            continuation converged).
         """
         pol = self.policy
         h = pol.acting_hamiltonian
