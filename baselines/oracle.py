@@ -103,6 +103,10 @@ class OracleResult:
 #:   (+3.7-4.0%; 150-170 s on a loaded machine: one fwd+bwd of 200 steps x 2 substeps costs
 #:   0.9 s for 200 states).
 #: - LQR-uneven: convex quadratic; one restart.
+#: - "default" (a user's problem): u=0, the "lqr" guess (exact on linear-quadratic problems:
+#:   it equals the Riccati optimum on LQR-n4 and LQR-uneven to 1e-4, tests/test_oracle.py)
+#:   and two random starts. Adding "lqr" left DoubleIntegrator-cont and the README's
+#:   DampedOscillator at the same mean J on 200 states to 10 digits.
 #: - LQR-n (issue 12; 32 test states): convex quadratic; one restart from u=0 reaches the
 #:   exact zero-order-hold Riccati optimum (``problem.riccati_optimum``) within the env's
 #:   RK4 error: max relative gap 1.4e-7 / 2.1e-6 / 4.0e-8 / 6.0e-7 / 5.5e-7 / 4.4e-7 for
@@ -124,7 +128,14 @@ class OracleResult:
 #: - Quadrotor2D (T=3, 60 steps): from u=0 (hover thrust), 200 iterations, 16 states:
 #:   J 0.763 (zero control 2508; final g 0.014), KKT median 0.67, max 3.7 (none converged:
 #:   aggressive manoeuvres put thrusts on the bounds), 182 CPU s. A random restart (8
-#:   states) ended at mean J 80 vs 0.435 from u=0 and never won a state: one restart.
+#:   states) ended at mean J 80 vs 0.435 from u=0 and never won a state. That one restart
+#:   was wrong on 200 states (rng 12345): mean J 2.79, with about 10 states at J 26-36,
+#:   local minima far from a trained NeuralPMP's J 0.3-1.7 there. Since v0.6 a second
+#:   restart, "lqr" (the hover LQR's controls, :func:`_lqr_controls`), wins 199 of the
+#:   200 states: mean J 0.591 (median 0.544), 430 CPU s. KKT residuals still do not reach
+#:   1e-5; the evidence is agreement with a third start: L-BFGS from a NeuralPMP model's
+#:   own closed-loop controls ends at most 0.4 % below it on the 49 states where that model
+#:   had beaten the u=0 oracle.
 ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     "PendulumProblem": {"inits": ["zero"], "max_iters": 200},
     "CartPoleProblem": {"inits": ["zero"], "max_iters": 300},
@@ -138,8 +149,8 @@ ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     "LQRNProblem": {"inits": ["zero"], "max_iters": 200},
     "CartPoleSwingUpProblem": {"inits": ["zero", "bang-search"], "max_iters": 150},
     "AcrobotProblem": {"inits": ["bang-search", "bang-search"], "max_iters": 150},
-    "Quadrotor2DProblem": {"inits": ["zero"], "max_iters": 200},
-    "default": {"inits": ["zero", "random", "random"], "max_iters": 300},
+    "Quadrotor2DProblem": {"inits": ["zero", "lqr"], "max_iters": 200},
+    "default": {"inits": ["zero", "lqr", "random", "random"], "max_iters": 300},
 }
 
 #: the L-BFGS settings shared by all problems
@@ -186,7 +197,9 @@ def initial_controls(
     bound; ``"random"``: uniform in the inner 90% of the box (from ``rng``);
     ``"switch-<f>"``: bang-bang 0.9·low for the first fraction ``f`` of the steps, then
     0.9·high (a back-then-forward pumping schedule); ``"pump-feedback"``: the controls of the
-    feedback ``u = 0.9·sign(v)`` (``v = q[:, -1]``, ``+`` at rest) rolled out from ``q0``.
+    feedback ``u = 0.9·sign(v)`` (``v = q[:, -1]``, ``+`` at rest) rolled out from ``q0``;
+    ``"lqr"``: the controls of the finite-horizon LQR feedback of the problem linearised at
+    a minimiser of the costs (:func:`_lqr_controls`), rolled out from ``q0``.
     """
     low, high = _box(problem)
     centre, half = 0.5 * (low + high), 0.5 * (high - low)
@@ -219,6 +232,8 @@ def initial_controls(
         return _bang_bang_search(problem, q0, segments, rng)
     if name == "energy-capture":
         return _mountaincar_energy_capture(problem, q0)
+    if name == "lqr":
+        return _lqr_controls(problem, q0)
     if name == "dp":
         bounds = _settings_for(problem).get("dp_bounds")
         if bounds is None:
@@ -230,9 +245,70 @@ def initial_controls(
     raise ValueError(
         f"unknown initial guess {name!r}; valid: 'zero', 'const+', 'const-', 'random', "
         "'switch-<fraction>', 'pump-feedback', 'bang-search' or 'bang-search-<segments>', "
-        "'energy-capture' (MountainCar only), 'dp' (problems with a 2-D state, scalar "
+        "'energy-capture' (MountainCar only), 'lqr', 'dp' (problems with a 2-D state, scalar "
         "control and dp_bounds in ORACLE_SETTINGS)."
     )
+
+
+def _lqr_controls(problem: ControlProblem, q0: torch.Tensor) -> torch.Tensor:
+    """The controls ``[B, N, m]`` of a finite-horizon LQR feedback rolled out from ``q0``.
+
+    Per state: ``q_g`` a minimiser of ``l(·, u_c) + g`` near ``q0`` (damped Newton; ``u_c``
+    the box centre), the dynamics linearised at ``(q_g, u_c)`` and held over each
+    interval (``A_d, B_d`` by the matrix exponential), the quadratic expansion of ``l`` there
+    (``Δt`` times its Hessian in ``(q, u)``) and of ``g`` at ``q_g``; the discrete Riccati
+    recursion gives ``u_k = u_c − K_k (q − q_g)``, clipped to the inner 90 % of the box.
+    The standard initial guess of trajectory optimisation toward an equilibrium (e.g. a
+    hover); it uses ``f`` and its derivatives, as the oracle does.
+    """
+    from pmp_agents.nets import _autograd_grad_hess
+    from pmp_agents.sweep import newton_minimiser
+
+    low, high = _box(problem)
+    centre, half = 0.5 * (low + high), 0.5 * (high - low)
+    b, n, m = q0.shape[0], problem.state_dim, problem.control_dim
+    u_c = centre.expand(b, m).clone()
+    q_g = newton_minimiser(lambda q: problem.running_cost(q, u_c) + problem.terminal_cost(q), q0)
+    with torch.enable_grad():
+        z = torch.cat([q_g, u_c], 1).requires_grad_(True)
+        f = problem.dynamics(z[:, :n], z[:, n:])
+        jac = torch.stack(
+            [torch.autograd.grad(f[:, i].sum(), z, retain_graph=i < n - 1)[0] for i in range(n)],
+            1,
+        )  # [B, n, n + m]
+    _, l_hess = _autograd_grad_hess(lambda x: problem.running_cost(x[:, :n], x[:, n:]), z)
+    _, g_hess = _autograd_grad_hess(problem.terminal_cost, q_g)
+    aug = torch.zeros(b, n + m, n + m, dtype=torch.float64)
+    aug[:, :n] = jac.detach()
+    steps = torch.as_tensor(problem.step_durations, dtype=torch.float64)
+    eye_m = torch.eye(m, dtype=torch.float64)
+    p_mat, gains = 0.5 * (g_hess + g_hess.transpose(1, 2)), []
+    for dt in reversed(steps.tolist()):
+        phi = torch.linalg.matrix_exp(aug * dt)
+        a_d, b_d = phi[:, :n, :n], phi[:, :n, n:]
+        q_k, n_k, r_k = (dt * l_hess[:, :n, :n], dt * l_hess[:, :n, n:], dt * l_hess[:, n:, n:])
+        s_mat = r_k + b_d.transpose(1, 2) @ p_mat @ b_d
+        s_mat = (
+            s_mat
+            + 1e-9 * (1.0 + s_mat.diagonal(dim1=1, dim2=2).abs().amax(1))[:, None, None] * eye_m
+        )
+        k_mat = torch.linalg.solve(s_mat, b_d.transpose(1, 2) @ p_mat @ a_d + n_k.transpose(1, 2))
+        p_mat = (
+            q_k
+            + a_d.transpose(1, 2) @ p_mat @ a_d
+            - (a_d.transpose(1, 2) @ p_mat @ b_d + n_k) @ k_mat
+        )
+        p_mat = 0.5 * (p_mat + p_mat.transpose(1, 2))
+        gains.append(torch.nan_to_num(k_mat, nan=0.0, posinf=0.0, neginf=0.0))
+    gains.reverse()
+
+    def feedback(q: torch.Tensor, k: int, t: float) -> torch.Tensor:
+        u = centre - (gains[k] @ (q - q_g)[..., None])[..., 0]
+        u = torch.where(torch.isfinite(u), u, centre.expand_as(u))
+        return torch.minimum(torch.maximum(u, centre - 0.9 * half), centre + 0.9 * half)
+
+    with torch.no_grad():
+        return rollout(problem, q0, policy=feedback, compute_eval=False).controls.clone()
 
 
 #: random bang-bang schedules tried per state by the ``"bang-search"`` initial guess

@@ -26,8 +26,7 @@ from collections.abc import Callable
 import torch
 
 from pmp_agents.flows import hamiltonian_flow
-from pmp_agents.nets import _autograd_grad_hess
-from pmp_agents.sweep import solve_extremal
+from pmp_agents.sweep import newton_minimiser, solve_extremal
 
 __all__ = ["CONTROLLERS", "OpenLoop", "SweepFeedback", "make_controller", "model_running_cost"]
 
@@ -143,27 +142,12 @@ class SweepFeedback(_Controller):
             run = (model_running_cost(h, qm, pm).reshape(b, -1) * tau).sum(1)
             return run + self.terminal_cost(ex.q[:, -1])
 
-    def _goal(self, q0: torch.Tensor) -> torch.Tensor:
-        """A minimiser of the declared ``g`` near ``q0 [B, n]``: damped Newton steps on the
-        user's formula (coordinates ``g`` does not depend on keep their value)."""
-        q = q0.clone()
-        eye = torch.eye(q0.shape[1], dtype=q0.dtype)
-        for _ in range(20):
-            grad, hess = _autograd_grad_hess(self.terminal_cost, q)
-            scale = 1e-6 * (1.0 + hess.diagonal(dim1=1, dim2=2).abs().amax(1))
-            step, info = torch.linalg.solve_ex(hess + scale[:, None, None] * eye, grad[..., None])
-            step = torch.where((info == 0)[:, None], step[..., 0], torch.zeros_like(q))
-            q = q - torch.nan_to_num(step, nan=0.0, posinf=0.0, neginf=0.0)
-            if float(grad.abs().max()) < 1e-10:
-                break
-        return torch.where(torch.isfinite(q), q, q0)
-
     def _continuation(self, h, q0: torch.Tensor, times: torch.Tensor):
         """The extremal from ``q0 [B, n]`` reached by continuation in the initial state:
         solve from ``q_g + λ (q0 − q_g)`` for ``λ = 1/K … 1`` (``q_g`` a minimiser of ``g``,
         ``K = continuation_steps``), each solve warm-started by the last, its path shifted
         to the new start (the shift fading to zero at ``T``). The last solve's result."""
-        goal = self._goal(q0)
+        goal = newton_minimiser(self.terminal_cost, q0)
         fade = torch.linspace(1.0, 0.0, times.numel(), dtype=q0.dtype)[None, :, None]
         q_path = p_path = None
         for k in range(1, self.continuation_steps + 1):

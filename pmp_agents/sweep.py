@@ -38,7 +38,7 @@ import torch
 
 from pmp_agents.nets import _autograd_grad_hess
 
-__all__ = ["Extremal", "hamiltonian_hessian", "solve_extremal"]
+__all__ = ["Extremal", "hamiltonian_hessian", "solve_extremal", "newton_minimiser"]
 
 Hamiltonian = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -90,6 +90,25 @@ def _h_grad_hess(h: Hamiltonian, z: torch.Tensor, n: int) -> tuple[torch.Tensor,
     if hasattr(h, "grad_hess"):
         return h.grad_hess(z[:, :n], z[:, n:])
     return _autograd_grad_hess(_of_z(h, n), z)
+
+
+def newton_minimiser(
+    fn: Callable[[torch.Tensor], torch.Tensor], q0: torch.Tensor, steps: int = 20
+) -> torch.Tensor:
+    """A minimiser of a row-wise ``fn: [B, n] -> [B]`` (e.g. the terminal cost ``g``) near
+    each row of ``q0 [B, n]``: damped Newton steps on ``fn`` (coordinates ``fn`` does not
+    depend on keep their value; rows whose step fails stay)."""
+    q = q0.detach().clone()
+    eye = torch.eye(q0.shape[1], dtype=q0.dtype)
+    for _ in range(steps):
+        grad, hess = _autograd_grad_hess(fn, q)
+        scale = 1e-6 * (1.0 + hess.diagonal(dim1=1, dim2=2).abs().amax(1))
+        step, info = torch.linalg.solve_ex(hess + scale[:, None, None] * eye, grad[..., None])
+        step = torch.where((info == 0)[:, None], step[..., 0], torch.zeros_like(q))
+        q = q - torch.nan_to_num(step, nan=0.0, posinf=0.0, neginf=0.0)
+        if float(grad.abs().max()) < 1e-10:
+            break
+    return torch.where(torch.isfinite(q), q, q0)
 
 
 def hamiltonian_hessian(

@@ -229,7 +229,7 @@ def test_plan_where_no_start_converges_continues_from_the_goal(model, monkeypatc
     )  # fmt: skip
     direct = ctrl.plan(q0)
     assert bool(torch.isfinite(direct[3]).all())  # this model's plans converge directly
-    goal = ctrl._goal(q0)
+    goal = controllers.newton_minimiser(model.problem.terminal_cost, q0)
     g_grad = torch.func.vmap(torch.func.grad(lambda q: model.problem.terminal_cost(q[None])[0]))
     assert float(g_grad(goal).abs().max()) < 1e-8  # a stationary point of the declared g
     starts, real = [], controllers.solve_extremal

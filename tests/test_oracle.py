@@ -113,6 +113,38 @@ def test_bad_inputs_explain_themselves():
         solve_oracle("Pendulum-cont", torch.zeros(2, 2))
 
 
+@pytest.mark.parametrize("env_id", ["LQR-n4", "LQR-uneven"])
+def test_lqr_guess_is_the_riccati_feedback_on_linear_quadratic_problems(env_id):
+    """On a linear-quadratic problem the ``"lqr"`` guess (discrete Riccati of the problem
+    linearised at the minimiser of ``l + g``) costs what the exact optimum costs."""
+    problem = get_problem(env_id)
+    q0 = torch.as_tensor(_states(problem, 16, seed=1), dtype=torch.float64)
+    u = initial_controls(problem, q0, "lqr", np.random.default_rng(0))
+    with torch.no_grad():
+        j = rollout(problem, q0, controls=u).total_cost
+    if hasattr(problem, "riccati_optimum"):
+        optimum = problem.riccati_optimum(q0).cost
+    else:
+        optimum = torch.as_tensor(problem.riccati().cost(q0[:, 0].numpy()))
+    np.testing.assert_allclose(j.numpy(), optimum.numpy(), rtol=1e-4)
+    assert bool((j < 0.5 * _zero_cost(problem, q0)).all())
+
+
+def test_quadrotor_oracle_starts_from_the_hover_lqr():
+    """State 5 of the 200 validation states (rng 12345): from the zero start L-BFGS stops at
+    a local minimum with J = 55 (measured); the hover LQR's controls alone cost ~0.5."""
+    from pmp_agents.baselines.oracle import ORACLE_SETTINGS
+
+    assert "lqr" in ORACLE_SETTINGS["Quadrotor2DProblem"]["inits"]
+    problem = get_problem("Quadrotor2D-cont")
+    q0 = torch.as_tensor(_states(problem, 200, seed=12345)[5:6], dtype=torch.float64)
+    u = initial_controls(problem, q0, "lqr", np.random.default_rng(0))
+    with torch.no_grad():
+        r = rollout(problem, q0, controls=u)
+    assert float(r.total_cost[0]) < 1.0 < 100.0 < float(_zero_cost(problem, q0)[0])
+    assert float(r.states[0, -1].abs().max()) < 0.2  # near hover at rest at T
+
+
 def test_initial_guesses_stay_inside_box():
     problem = get_problem("MountainCar-cont", horizon=20.0, dt=1.0, substeps=2)
     q0 = _states(problem, 4)
@@ -125,6 +157,7 @@ def test_initial_guesses_stay_inside_box():
         "switch-0.3",
         "pump-feedback",
         "energy-capture",
+        "lqr",
         "dp",
     ]:
         u = initial_controls(problem, q0, name, rng)
