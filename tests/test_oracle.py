@@ -132,7 +132,8 @@ def test_lqr_guess_is_the_riccati_feedback_on_linear_quadratic_problems(env_id):
 
 def test_quadrotor_oracle_starts_from_the_hover_lqr():
     """State 5 of the 200 validation states (rng 12345): from the zero start L-BFGS stops at
-    a local minimum with J = 55 (measured); the hover LQR's controls alone cost ~0.5."""
+    a local minimum (J = 32.8 with 200 iterations, 55 with 100; measured), while the hover
+    LQR's controls alone cost about 0.5."""
     from pmp_agents.baselines.oracle import ORACLE_SETTINGS
 
     assert "lqr" in ORACLE_SETTINGS["Quadrotor2DProblem"]["inits"]
