@@ -132,7 +132,7 @@ class OracleResult:
 #:   was wrong on 200 states (rng 12345): mean J 2.79, with about 10 states at J 26-36,
 #:   local minima far from a trained NeuralPMP's J 0.3-1.7 there. Since v0.6 a second
 #:   restart, "lqr" (the hover LQR's controls, :func:`_lqr_controls`), wins 199 of the
-#:   200 states: mean J 0.591 (median 0.544), 430 CPU s. KKT residuals still do not reach
+#:   200 states: mean J 0.591 (median 0.544), 432 s wall. KKT residuals still do not reach
 #:   1e-5; the evidence is agreement with a third start: L-BFGS from a NeuralPMP model's
 #:   own closed-loop controls ends at most 0.4 % below it on the 49 states where that model
 #:   had beaten the u=0 oracle.
