@@ -272,10 +272,15 @@ def _lqr_controls(problem: ControlProblem, q0: torch.Tensor) -> torch.Tensor:
     with torch.enable_grad():
         z = torch.cat([q_g, u_c], 1).requires_grad_(True)
         f = problem.dynamics(z[:, :n], z[:, n:])
-        jac = torch.stack(
-            [torch.autograd.grad(f[:, i].sum(), z, retain_graph=i < n - 1)[0] for i in range(n)],
-            1,
-        )  # [B, n, n + m]
+        rows = []
+        for i in range(n):  # a component that does not depend on (q, u) has a zero row
+            grad = None
+            if f[:, i].requires_grad:
+                (grad,) = torch.autograd.grad(
+                    f[:, i].sum(), z, retain_graph=True, allow_unused=True
+                )
+            rows.append(torch.zeros_like(z) if grad is None else grad)
+        jac = torch.stack(rows, 1)  # [B, n, n + m]
     _, l_hess = _autograd_grad_hess(lambda x: problem.running_cost(x[:, :n], x[:, n:]), z)
     _, g_hess = _autograd_grad_hess(problem.terminal_cost, q_g)
     aug = torch.zeros(b, n + m, n + m, dtype=torch.float64)

@@ -130,6 +130,43 @@ def test_lqr_guess_is_the_riccati_feedback_on_linear_quadratic_problems(env_id):
     assert bool((j < 0.5 * _zero_cost(problem, q0)).all())
 
 
+def test_lqr_guess_on_a_users_problem_with_a_clock_state():
+    """A user's state may hold a clock (``ṫ = 1``, a row of ``f`` that depends on nothing):
+    the ``"lqr"`` guess still works, and the default oracle (which includes it) runs."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    from custom_problem import DampedOscillator
+
+    class ClockedOscillator(DampedOscillator):
+        state_dim = 3
+
+        def dynamics(self, q, u):
+            ones = torch.ones_like(q[:, :1])
+            return torch.cat([super().dynamics(q[:, :2], u), ones], 1)
+
+        def running_cost(self, q, u):
+            return super().running_cost(q[:, :2], u)
+
+        def terminal_cost(self, q):
+            return super().terminal_cost(q[:, :2])
+
+        def sample_initial_states(self, n, split="train", rng=None):
+            q = super().sample_initial_states(n, split, rng)
+            return torch.cat([q, torch.zeros(n, 1, dtype=q.dtype)], 1)
+
+    problem = ClockedOscillator()
+    q0 = problem.sample_initial_states(8, "test", np.random.default_rng(2))
+    u = initial_controls(problem, q0, "lqr", np.random.default_rng(0))
+    assert u.shape == (8, problem.num_steps, 1) and bool(torch.isfinite(u).all())
+    with torch.no_grad():
+        j = rollout(problem, q0, controls=u).total_cost
+    assert bool((j < _zero_cost(problem, q0)).all())
+    res = solve_oracle(problem, q0, max_iters=20)
+    assert "lqr" in res.report["restarts"] and bool(torch.isfinite(res.total_cost).all())
+
+
 def test_quadrotor_oracle_starts_from_the_hover_lqr():
     """State 5 of the 200 validation states (rng 12345): from the zero start L-BFGS stops at
     a local minimum (J = 32.8 with 200 iterations, 55 with 100; measured), while the hover
