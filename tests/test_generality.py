@@ -141,6 +141,43 @@ def test_plan_queries_store_the_true_f_at_the_planned_nodes_and_are_counted():
     assert model.num_timesteps - off.num_timesteps == int(planned.sum())
 
 
+class _TrueAffineNet:
+    """``parts(q)`` of the true control-affine ``f`` plus a constant error ``offset [n]``."""
+
+    declared_cost = True
+
+    def __init__(self, problem, offset: torch.Tensor) -> None:
+        self.problem, self.offset = problem, offset
+
+    def parts(self, q):
+        zero = torch.zeros(q.shape[0], self.problem.control_dim, dtype=q.dtype)
+        a = self.problem.dynamics(q, zero)
+        cols = [self.problem.dynamics(q, zero + e) - a for e in torch.eye(zero.shape[1]).to(q)]
+        return a + self.offset, torch.stack(cols, -1), torch.zeros(q.shape[0], dtype=q.dtype)
+
+
+def test_local_fit_scales_a_component_that_does_not_move_at_the_box_centre_by_its_controls():
+    """The quadrotor's ``φ̈`` is exactly 0 at hover thrust (the box centre). Scaled by its
+    spread there (v0.5), ``_floor`` gave it about 1e-3 of the largest spread, a weight about
+    1e4–1e6 times the other components', and the drift of ``ẍ``, ``z̈`` was barely fitted.
+    Now the components that move at the centre keep their spread there, and ``φ̈`` takes its
+    spread over all local samples: an error of 10 % of each component's scale costs the same."""
+    pb = get_problem("Quadrotor2D-cont")
+    model = NeuralPMP(ControlEnv(pb), **_TINY_PLAN)
+    model.learn(phase="forward")
+    data = model._forward.data
+    mem = data.local
+    f, centre = mem.column("f"), mem.column("anchor")[:, 0] > 0.5
+    assert bool((f[centre][:, 5] == 0).all()) and bool((f[centre][:, :5].std(0) > 0).all())
+    scale = torch.cat([f[centre][:, :5].std(0), f[:, 5:].std(0)])
+    assert float(scale[5]) > float(scale[:5].max())  # φ̈ moves most, with controls
+    for i in range(pb.state_dim):
+        offset = torch.zeros(pb.state_dim, dtype=torch.float64)
+        offset[i] = 0.1 * scale[i]
+        loss = data.local_fit(_TrueAffineNet(pb, offset))
+        assert float(loss) == pytest.approx(0.01, rel=1e-9), (i, float(loss))
+
+
 def test_structured_hamiltonian_rate_shrinks_with_its_output_width():
     """``h_θ``'s Adam rate is the configured one up to ``k = n(1+m) = 8`` outputs and
     ``× √(8/k)`` beyond (``LQR-n32``: k = 544); the paper's MLP ``h_θ`` is not scaled."""

@@ -34,6 +34,16 @@ def _floor(x: torch.Tensor) -> torch.Tensor:
     return x.clamp_min(1e-3 * float(x.max()) + 1e-12)
 
 
+def _drift_spread(centre: torch.Tensor, local: torch.Tensor) -> torch.Tensor:
+    """Per-column spread of ``f`` at the box centre ``centre [R, n]``; where a column is
+    below 1e-3 of the largest (it does not move there), its spread over ``local [S, n]``."""
+    if centre.shape[0] < 2:
+        return _spread(centre)
+    raw = centre.std(0)
+    still = raw < 1e-3 * float(raw.max())
+    return torch.where(still, _spread(local), _floor(raw))
+
+
 def _spread(x: torch.Tensor) -> torch.Tensor:
     """Per-column std of ``x [R, k]`` (ones while fewer than 2 rows: no NaN scale)."""
     if x.shape[0] < 2:
@@ -175,10 +185,19 @@ class TupleData:
         return loss + regression_loss(l_hat / s_l, b["l"][:, 0] / s_l, kind)
 
     def local_fit(self, net) -> torch.Tensor:
-        """Tuple fit on the local memory, normalised by its own spread."""
+        """Tuple fit on the local memory, each component of ``f`` normalised by its spread.
+
+        The spread of component ``i`` is taken at the box centre (the drift's spread), as
+        before. Where the drift does not move there (below ``_floor``'s 1e-3 of the largest:
+        the quadrotor's ``φ̈ = 0`` at hover thrust, the double integrator's ``v̇ = u``), it
+        is the component's spread over all local samples (random controls included) instead.
+        Before, that floor gave such a component a weight about 1e4–1e6 times the others',
+        and the quadrotor's drift of ``ẍ``, ``z̈`` was barely fitted (session 10 of
+        ``docs/neural_pmp_generality.md``). Planned nodes never set a scale.
+        """
         mem = self.local
-        anchor = mem.column("anchor")[:, 0] > 0.5
-        s_f = _spread(mem.column("f")[anchor])
+        anchor = mem.column("anchor")[:, 0]
+        s_f = _drift_spread(mem.column("f")[anchor > 0.5], mem.column("f")[anchor > -0.5])
         s_l = _spread(mem.column("l"))[0].clamp_min(1e-8)
         return self._tuple_fit(net, mem.sample(self.cfg.hamiltonian_batch_size), s_f, s_l)
 
