@@ -16,7 +16,7 @@ __all__ = ["CONTROL_MODES", "PRESETS", "NeuralPMPConfig", "make_config"]
 
 #: acting rules: the paper's open loop along the learned flow, and ours (the learned
 #: extremal planned by a Newton/Riccati sweep plus neighbouring-extremal feedback); each
-#: with ``u*`` at the left end of the control interval or at its midpoint
+#: with ``u*`` at the left end of the control interval or at its midpoint(s)
 CONTROL_MODES = ("open_loop", "open_loop_midpoint", "sweep_feedback", "sweep_feedback_midpoint")
 _LOSS_TYPES = ("mse", "smooth_l1")
 _STRUCTURES = ("auto", "mlp", "control_affine")
@@ -96,6 +96,9 @@ class NeuralPMPConfig:
     :param act_sweep_substeps: midpoint nodes per interval of the acting sweep (None: the
         env's RK4 substeps).
     :param act_sweep_iterations: Newton iterations of the acting sweep.
+    :param act_control_nodes: the ``_midpoint`` modes hold, over each control interval, the
+        mean of the model's ``u*`` at the midpoints of this many equal parts of it (1: at
+        the interval's midpoint alone, v0.5).
     :param act_continuation_steps: where neither start of the acting sweep converges, solve
         again along this many initial states from a minimiser of the declared ``g`` to the
         state, each warm-started from the last (continuation; 0: off).
@@ -139,6 +142,7 @@ class NeuralPMPConfig:
     control_mode: str = "sweep_feedback_midpoint"
     act_sweep_substeps: int | None = None
     act_sweep_iterations: int = 12
+    act_control_nodes: int = 2
     act_continuation_steps: int = 8
     solver: str = "rk4"
     solver_method: str | None = None
@@ -183,7 +187,7 @@ class NeuralPMPConfig:
         positive = (
             "n_train_states", "batch_size", "hamiltonian_batch_size", "gradient_steps",
             "buffer_size", "search_interval", "n_validation_states", "eval_interval",
-            "substeps", "act_sweep_iterations",
+            "substeps", "act_sweep_iterations", "act_control_nodes",
         )  # fmt: skip
         non_negative = (
             "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",

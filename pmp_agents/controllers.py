@@ -26,7 +26,7 @@ from collections.abc import Callable
 import torch
 
 from pmp_agents.flows import hamiltonian_flow
-from pmp_agents.sweep import newton_minimiser, solve_extremal
+from pmp_agents.sweep import Extremal, newton_minimiser, solve_extremal
 
 __all__ = ["CONTROLLERS", "OpenLoop", "SweepFeedback", "make_controller", "model_running_cost"]
 
@@ -35,6 +35,12 @@ def model_running_cost(h, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     """The learned model's running cost along its flow, ``l̂ = h − p·∂h/∂p`` ``[B]``."""
     _, h_p = h.gradients(q, p)
     return h(q, p) - (p * h_p).sum(-1)
+
+
+#: the continuation halves a failed step in λ at most this often ...
+_CONTINUATION_HALVINGS = 3
+#: ... and runs at most this many times ``continuation_steps`` solves in all
+_CONTINUATION_SOLVES = 3
 
 
 def _rows_where(mask: torch.Tensor, new, old) -> tuple[torch.Tensor, ...]:
@@ -54,31 +60,45 @@ class _Controller:
         terminal_cost: Callable[[torch.Tensor], torch.Tensor],
         midpoint: bool,
         flow_kwargs: dict,
+        control_nodes: int = 1,
     ) -> None:
         self.policy, self.grid, self.terminal_cost = policy, grid, terminal_cost
         self.midpoint = bool(midpoint)
+        self.control_nodes = int(control_nodes)
         self.flow_kwargs = dict(flow_kwargs, substeps=1)
         self.n = policy.state_dim
         self.num_steps = grid.numel() - 1
 
     def _interval(self, q, p, k: torch.Tensor):
-        """``(u [B, m], q̂_{k+1}, p̂_{k+1})``: ``u*`` at the left end or the midpoint of the
-        flow of ``(q, p)`` over ``[t_k, t_{k+1}]``."""
+        """``(u [B, m], q̂_{k+1}, p̂_{k+1})`` of the flow of ``(q, p)`` over ``[t_k, t_{k+1}]``.
+
+        ``u`` is held over the interval: ``u*`` at its left end, or (the ``_midpoint``
+        modes) the mean of ``u*`` at the midpoints of ``control_nodes`` equal parts of it
+        (1: the midpoint alone). The mean is the constant closest to the flow's ``u*(t)``
+        and, for a control-affine ``f``, moves the state as the flow does to first order.
+        Where ``u*`` switches within an interval (the quadrotor's bang-bang turns), the
+        midpoint alone can be far from it: session 10 of ``docs/neural_pmp_generality.md``.
+        """
         pol = self.policy
         h = pol.acting_hamiltonian
         u = torch.empty(q.shape[0], pol.action_space.shape[0], dtype=q.dtype)
         q_next, p_next = torch.empty_like(q), torch.empty_like(p)
+        s = self.control_nodes if self.midpoint else 1
         with torch.no_grad():
             for kk in torch.unique(k).tolist():
                 rows = k == kk
                 t0, t1 = float(self.grid[kk]), float(self.grid[kk + 1])
-                times = torch.tensor([t0, 0.5 * (t0 + t1), t1], dtype=q.dtype)
+                inner = [t0 + (j + 0.5) / s * (t1 - t0) for j in range(s)]
+                times = torch.tensor([t0, *inner, t1], dtype=q.dtype)
                 fl = hamiltonian_flow(
                     h, q[rows], p[rows], times, create_graph=False, **self.flow_kwargs
                 )
-                node = 1 if self.midpoint else 0
-                u[rows] = pol.control(fl.q[:, node], fl.p[:, node], h)
-                q_next[rows], p_next[rows] = fl.q[:, 2], fl.p[:, 2]
+                if self.midpoint:
+                    us = [pol.control(fl.q[:, 1 + j], fl.p[:, 1 + j], h) for j in range(s)]
+                    u[rows] = us[0] if s == 1 else torch.stack(us).mean(0)
+                else:
+                    u[rows] = pol.control(fl.q[:, 0], fl.p[:, 0], h)
+                q_next[rows], p_next[rows] = fl.q[:, -1], fl.p[:, -1]
         return u, q_next, p_next
 
 
@@ -142,25 +162,64 @@ class SweepFeedback(_Controller):
             run = (model_running_cost(h, qm, pm).reshape(b, -1) * tau).sum(1)
             return run + self.terminal_cost(ex.q[:, -1])
 
-    def _continuation(self, h, q0: torch.Tensor, times: torch.Tensor):
+    def _continuation(self, h, q0: torch.Tensor, times: torch.Tensor) -> Extremal:
         """The extremal from ``q0 [B, n]`` reached by continuation in the initial state:
-        solve from ``q_g + λ (q0 − q_g)`` for ``λ = 1/K … 1`` (``q_g`` a minimiser of ``g``,
-        ``K = continuation_steps``), each solve warm-started by the last, its path shifted
-        to the new start (the shift fading to zero at ``T``). The last solve's result."""
+        solve from ``q_g + λ (q0 − q_g)`` for ``λ = 1/K, 2/K, … 1`` (``q_g`` a minimiser of
+        ``g``, ``K = continuation_steps``), each solve warm-started by the last converged
+        one, its path shifted to the new start (the shift fading to zero at ``T``).
+
+        Where a solve does not converge, the step in ``λ`` is halved (down to
+        ``1/(K·2^_CONTINUATION_HALVINGS)``) and doubled again, up to ``1/K``, after each
+        solve that converges; a row gives up at the smallest step or after
+        ``_CONTINUATION_SOLVES · K`` solves in all, and keeps its last solve. Rows that
+        converge at every ``k/K`` get exactly the fixed schedule's solves (v0.5). On the
+        quadrotor (session 10) a fixed schedule of 8 failed at ``λ = 7/8`` and ended at a
+        stalled iterate whose gains reached 910; halving converges.
+        """
         goal = newton_minimiser(self.terminal_cost, q0)
         fade = torch.linspace(1.0, 0.0, times.numel(), dtype=q0.dtype)[None, :, None]
-        q_path = p_path = None
-        for k in range(1, self.continuation_steps + 1):
-            lam = k / self.continuation_steps
-            start = q0 if k == self.continuation_steps else goal + lam * (q0 - goal)
-            if q_path is not None:
-                q_path = q_path + (start - q_path[:, 0])[:, None] * fade
+        b, k_steps = q0.shape[0], self.continuation_steps
+        unit = 2**_CONTINUATION_HALVINGS  # λ in integer units of 1/(K·unit): exact
+        full = k_steps * unit
+        done = torch.zeros(b, dtype=torch.long)  # λ of the last converged solve, in units
+        step = torch.full((b,), unit, dtype=torch.long)
+        q_path = q0[:, None].expand(b, times.numel(), -1).clone()
+        p_path = torch.zeros_like(q_path)
+        solved = torch.zeros(b, dtype=torch.bool)  # a converged path to warm-start from
+        out = Extremal(
+            q_path.clone(), p_path.clone(), torch.zeros(*q_path.shape, q0.shape[1]).to(q0),
+            torch.full((b,), math.inf, dtype=q0.dtype), torch.zeros(b, dtype=torch.bool), 0,
+        )  # fmt: skip
+        active = torch.ones(b, dtype=torch.bool)
+        for _ in range(_CONTINUATION_SOLVES * k_steps):
+            rows = torch.nonzero(active)[:, 0]
+            if rows.numel() == 0:
+                break
+            target = torch.minimum(done[rows] + step[rows], torch.tensor(full))
+            lam = (target.to(q0.dtype) / full)[:, None]
+            start = goal[rows] + lam * (q0[rows] - goal[rows])
+            start = torch.where(target[:, None] == full, q0[rows], start)
+            warm = solved[rows][:, None, None]
+            guess = torch.where(  # the last converged path shifted, or solve_extremal's default
+                warm, q_path[rows] + (start - q_path[rows, 0])[:, None] * fade, start[:, None]
+            )
             ex = solve_extremal(
-                h, self.terminal_cost, start, times, q_path, p_path,
-                max_iter=self.sweep_iterations,
+                h, self.terminal_cost, start, times, guess.contiguous(),
+                torch.where(warm, p_path[rows], 0.0), max_iter=self.sweep_iterations,
             )  # fmt: skip
-            q_path, p_path = ex.q, ex.p
-        return ex
+            ok = ex.converged
+            last = ok & (target == full)
+            for field in ("q", "p", "gain", "residual", "converged"):
+                getattr(out, field)[rows] = getattr(ex, field)
+            q_path[rows[ok]], p_path[rows[ok]] = ex.q[ok], ex.p[ok]
+            solved[rows[ok]] = True
+            done[rows[ok]] = target[ok]
+            step[rows[ok]] = torch.minimum(2 * step[rows[ok]], torch.tensor(unit))
+            step[rows[~ok]] = step[rows[~ok]] // 2
+            active[rows[last]] = False
+            active[rows[~ok & (step[rows] == 0)]] = False
+        out.converged &= done == full  # converged from q0 itself
+        return out
 
     def plan(self, q0: torch.Tensor, k0: int = 0, deterministic: bool = True):
         """The extremal of the acting ``h`` from ``q0`` at ``t_{k0}`` and its gains.
@@ -250,9 +309,9 @@ def make_controller(mode: str, policy, grid, terminal_cost, flow_kwargs, cfg, su
     family = mode[: -len("_midpoint")] if midpoint else mode
     if family == "sweep_feedback":
         return SweepFeedback(
-            policy, grid, terminal_cost, midpoint, flow_kwargs,
+            policy, grid, terminal_cost, midpoint, flow_kwargs, cfg.act_control_nodes,
             sweep_substeps=cfg.act_sweep_substeps or substeps,
             sweep_iterations=cfg.act_sweep_iterations,
             continuation_steps=cfg.act_continuation_steps,
         )  # fmt: skip
-    return OpenLoop(policy, grid, terminal_cost, midpoint, flow_kwargs)
+    return OpenLoop(policy, grid, terminal_cost, midpoint, flow_kwargs, cfg.act_control_nodes)

@@ -112,7 +112,8 @@ class NeuralPMP(BaseAlgorithm):
        multi-start search, distilled into ``P_φ``);
     3. acting solves the PMP boundary-value problem of the learned ``h`` (Newton + Riccati
        sweep, :mod:`pmp_agents.sweep`) and applies the neighbouring-extremal costate
-       ``p̂_k + S_k (q − q̂_k)`` at the observed state with ``u*`` at the interval midpoint
+       ``p̂_k + S_k (q − q̂_k)`` at the observed state, holding the mean of ``u*`` at the
+       midpoints of the interval's halves (``act_control_nodes``)
        (shooting the learned flow cannot hold CartPole's pole: its unstable mode amplifies
        a costate error like e^{3.9 t});
     4. the phase-1 checkpoint with the lowest true J on validation states is kept (counted
@@ -123,7 +124,8 @@ class NeuralPMP(BaseAlgorithm):
 
     **Control modes** (:data:`~pmp_agents.config.CONTROL_MODES`, settable
     :attr:`control_mode`): ``sweep_feedback`` (ours) and ``open_loop`` (the paper), each with
-    ``u*`` at the left end of the interval or at its ``_midpoint``. The rules the previous
+    ``u*`` at the left end of the interval or (``_midpoint``) the mean of ``u*`` at the midpoints
+    of ``act_control_nodes`` equal parts of it. The rules the previous
     version also offered (costate, adjoint and time-adjoint feedback, act-time shooting, a
     per-interval re-solve) were dominated on every env and are gone (their numbers are in
     the ablation page's history).

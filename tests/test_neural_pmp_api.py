@@ -190,6 +190,39 @@ def test_sweep_plan_converges_on_the_trained_model(model):
     assert torch.allclose(q_hat[:, 0], q0)
 
 
+def test_held_control_is_the_mean_of_u_star_over_the_interval(model):
+    """The ``_midpoint`` modes hold, over an interval, the mean of the model's ``u*`` at the
+    midpoints of ``act_control_nodes`` equal parts of the flow of ``(q, p)``; 1 node is the
+    midpoint alone (v0.5). A held control that leaves the flow's mean (the quadrotor's
+    bang-bang turns, session 10) moved the state far from the plan in one step."""
+    from pmp_agents.flows import hamiltonian_flow
+
+    ctrl, pol = model._controller, model.policy
+    h = pol.acting_hamiltonian
+    q = model.problem.sample_initial_states(6, "test", np.random.default_rng(3)).double()
+    p = 3.0 * torch.randn(6, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    k = torch.tensor([0, 0, 4, 4, 9, 19])
+    assert ctrl.midpoint and ctrl.control_nodes == model.config.act_control_nodes == 2
+    held = {}
+    for nodes in (1, 2, 5):
+        ctrl.control_nodes = nodes
+        u, q_next, _ = ctrl._interval(q, p, k)
+        held[nodes] = u
+        for i in range(6):
+            t0, t1 = float(ctrl.grid[k[i]]), float(ctrl.grid[k[i] + 1])
+            mids = [t0 + (j + 0.5) * (t1 - t0) / nodes for j in range(nodes)]
+            fl = hamiltonian_flow(h, q[i : i + 1], p[i : i + 1], [t0, *mids, t1], substeps=1)
+            want = torch.stack(
+                [pol.control(fl.q[:, j], fl.p[:, j], h) for j in range(1, nodes + 1)]
+            )
+            torch.testing.assert_close(u[i : i + 1], want.mean(0), rtol=0, atol=1e-12)
+            torch.testing.assert_close(q_next[i : i + 1], fl.q[:, -1], rtol=0, atol=1e-12)
+    ctrl.control_nodes = model.config.act_control_nodes
+    assert float((held[1] - held[2]).abs().max()) > 1e-6  # the nodes do change the control
+    with pytest.raises(ValueError, match="act_control_nodes"):
+        NeuralPMP("Pendulum-cont", act_control_nodes=0)
+
+
 def test_plan_without_convergence_keeps_the_nearest_iterate_and_its_gains(model):
     """Where no Newton start converges (here: no iteration allowed), the plan is the start
     with the smallest residual and the gains of its linearisation, not an open-loop flow
@@ -250,6 +283,51 @@ def test_plan_where_no_start_converges_continues_from_the_goal(model, monkeypatc
     assert torch.allclose(j, direct[3], rtol=1e-6), (j, direct[3])  # the same extremal here
     assert torch.allclose(q_hat, direct[0], atol=1e-6)
     assert torch.allclose(gain, direct[2], atol=1e-5)
+
+
+def test_continuation_halves_its_step_where_a_solve_fails(model, monkeypatch):
+    """Where a continuation solve fails (here: reported failed at λ = 3/4 for states 0 and 1),
+    those rows retry at 5/8 from their last converged solve and then step on by 1/4 again;
+    the other rows get exactly the fixed schedule ``k/4``; every row ends converged from
+    ``q0`` itself."""
+    from pmp_agents import controllers
+
+    q0 = model.problem.sample_initial_states(6, "test", np.random.default_rng(3)).double()
+    ctrl = controllers.SweepFeedback(
+        model.policy, model._grid, model.problem.terminal_cost, True,
+        model._flow_kwargs(), sweep_substeps=1, continuation_steps=4,
+    )  # fmt: skip
+    direct = ctrl.plan(q0)
+    goal = controllers.newton_minimiser(model.problem.terminal_cost, q0)
+    calls, real = [], controllers.solve_extremal
+
+    def on_line(start):
+        """``(row, λ)`` with ``start = goal + λ (q0 − goal)`` of that row."""
+        for i in range(q0.shape[0]):
+            d = q0[i] - goal[i]
+            lam = float((start - goal[i]) @ d / (d @ d))
+            if torch.allclose(start, goal[i] + lam * d, rtol=0, atol=1e-12):
+                return i, lam
+        raise AssertionError(f"{start} is on no row's line")
+
+    def fail_at_three_quarters(h, g, start, *args, **kwargs):
+        ex = real(h, g, start, *args, **kwargs)
+        calls.append([] if len(calls) < 2 else [on_line(r) for r in start])
+        for j, (i, lam) in enumerate(calls[-1]):
+            ex.converged[j] &= not (i < 2 and abs(lam - 0.75) < 1e-12)
+        if len(calls) <= 2:  # the zero-costate and P_φ starts report failure
+            ex.converged = torch.zeros_like(ex.converged)
+        return ex
+
+    monkeypatch.setattr(controllers, "solve_extremal", fail_at_three_quarters)
+    q_hat, _, gain, j = ctrl.plan(q0)
+    seen = {i: [lam for call in calls for (r, lam) in call if r == i] for i in range(6)}
+    for i in range(2, 6):
+        assert seen[i] == pytest.approx([0.25, 0.5, 0.75, 1.0], abs=1e-12), seen[i]
+    for i in range(2):
+        assert seen[i] == pytest.approx([0.25, 0.5, 0.75, 0.625, 0.875, 1.0], abs=1e-12)
+    assert bool(torch.isfinite(j).all()) and torch.equal(q_hat[:, 0], q0)
+    assert torch.allclose(j, direct[3], rtol=1e-6)  # the same extremals here
 
 
 def test_load_refuses_other_grid_corrupted_and_foreign_zips(model, tmp_path):
