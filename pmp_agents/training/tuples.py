@@ -30,17 +30,20 @@ _PLAN_BOUND = 30.0  # plan nodes are queried out to this many q scales
 _PLAN_ROW = -1.0
 
 
+_FLOOR = 1e-3  # a spread below this fraction of a row's largest counts as "does not move"
+
+
 def _floor(x: torch.Tensor) -> torch.Tensor:
-    return x.clamp_min(1e-3 * float(x.max()) + 1e-12)
+    return x.clamp_min(_FLOOR * float(x.max()) + 1e-12)
 
 
 def _drift_spread(centre: torch.Tensor, local: torch.Tensor) -> torch.Tensor:
     """Per-column spread of ``f`` at the box centre ``centre [R, n]``; where a column is
-    below 1e-3 of the largest (it does not move there), its spread over ``local [S, n]``."""
+    below ``_FLOOR`` of the largest (it does not move there), its spread over ``local [S, n]``."""
     if centre.shape[0] < 2:
         return _spread(centre)
     raw = centre.std(0)
-    still = raw < 1e-3 * float(raw.max())
+    still = raw < _FLOOR * float(raw.max())
     return torch.where(still, _spread(local), _floor(raw))
 
 
