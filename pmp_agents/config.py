@@ -130,7 +130,7 @@ class NeuralPMPConfig:
     nodes_per_flow: int = 2
     local_samples: int = 32
     local_dynamics_fit: float = 1000.0
-    plan_queries: int = 0
+    plan_queries: int = 32
     keep_best: bool = True
     n_validation_states: int = 32
     eval_interval: int = 100
@@ -240,6 +240,7 @@ PRESETS: dict[str, NeuralPMPConfig] = {
         nodes_per_flow=0,
         local_samples=0,
         local_dynamics_fit=0.0,
+        plan_queries=0,
         keep_best=False,
         forward_iterations=600,
         warmup_iterations=0,

@@ -137,7 +137,7 @@ def test_plan_queries_store_the_true_f_at_the_planned_nodes_and_are_counted():
     q, u, f = mem.column("q")[planned], mem.column("u")[planned], mem.column("f")[planned]
     torch.testing.assert_close(f, pb.dynamics(q, u))
     assert (u.abs() <= float(pb._high_np[0]) + 1e-9).all()  # controls within the box
-    off = NeuralPMP(ControlEnv(pb), **_TINY_PLAN).learn(phase="forward")
+    off = NeuralPMP(ControlEnv(pb), plan_queries=0, **_TINY_PLAN).learn(phase="forward")
     assert model.num_timesteps - off.num_timesteps == int(planned.sum())
 
 
@@ -167,15 +167,19 @@ def test_local_fit_scales_a_component_that_does_not_move_at_the_box_centre_by_it
     model.learn(phase="forward")
     data = model._forward.data
     mem = data.local
-    f, centre = mem.column("f"), mem.column("anchor")[:, 0] > 0.5
+    f, anchor = mem.column("f"), mem.column("anchor")[:, 0]
+    centre, local = anchor > 0.5, anchor > -0.5  # plan rows (anchor -1) set no scale
     assert bool((f[centre][:, 5] == 0).all()) and bool((f[centre][:, :5].std(0) > 0).all())
-    scale = torch.cat([f[centre][:, :5].std(0), f[:, 5:].std(0)])
+    assert bool((~local).any())  # the default plan queries stored rows too
+    scale = torch.cat([f[centre][:, :5].std(0), f[local][:, 5:].std(0)])
     assert float(scale[5]) > float(scale[:5].max())  # φ̈ moves most, with controls
     for i in range(pb.state_dim):
         offset = torch.zeros(pb.state_dim, dtype=torch.float64)
         offset[i] = 0.1 * scale[i]
         loss = data.local_fit(_TrueAffineNet(pb, offset))
-        assert float(loss) == pytest.approx(0.01, rel=1e-9), (i, float(loss))
+        # rel 1e-6: the plan rows' f reaches 100 m/s², where the exact affine parts of
+        # f(q, 0) + B u round to ~1e-7 of a scale (the zero-offset loss is ~1e-14)
+        assert float(loss) == pytest.approx(0.01, rel=1e-6), (i, float(loss))
 
 
 def test_structured_hamiltonian_rate_shrinks_with_its_output_width():

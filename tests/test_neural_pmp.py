@@ -202,9 +202,9 @@ def test_default_training_reaches_the_oracle_with_a_small_budget(env_id):
 #: a recorded short run of this version (torch 2.13.0, CPU): refactors must keep it
 RECORDED = {
     # re-recorded for v0.3: scales within the fitted control span, declared l₀ in h_θ;
-    # controls re-recorded for v0.6: the held control is the mean of u* at 2 nodes (the
-    # weights and counts are v0.3's)
-    "ours": (-4.350560047274776, 548.7886718757616, 6048, [-0.34277722239, -0.34772679210]),
+    # controls re-recorded for v0.6: the held control is the mean of u* at 2 nodes; all
+    # re-recorded for v0.7: plan_queries=32 by default (f queried along the planned extremals)
+    "ours": (-4.727417894272415, 549.0442796535087, 7328, [-0.19102603197, -0.19547946751]),
     "paper": (-16.803199572455306, 613.6872272978458, 4304, [-0.01600826532, -0.01650056988]),
 }
 
