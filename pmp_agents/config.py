@@ -74,7 +74,8 @@ class NeuralPMPConfig:
     :param local_dynamics_fit: weight of the tuple fit on those local samples.
     :param plan_queries: train states whose planned extremals (the acting sweep's plan of
         the current ``h_θ``) are queried at every cost search: ``f`` at each plan node and
-        its planned control, fitted like the local samples (0: off). The planner's
+        its planned control, fitted like the local samples; each node is one counted
+        evaluation (default 32 since v0.7; 0: off, as the paper preset). The planner's
         trajectories are where an optimistic model is wrong.
     :param keep_best: keep the phase-1 checkpoint with the lowest true-dynamics J on the
         validation states (their rollouts are counted).
