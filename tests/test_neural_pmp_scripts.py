@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import functools
+import json
 
 import numpy as np
+import pytest
 import torch
 
 from pmp_agents.benchmark import neural_pmp_ablation, neural_pmp_budget, neural_pmp_speed
@@ -23,6 +25,24 @@ def test_budget_script_reports_validation_and_test_gaps():
     assert np.isfinite(rec["gap_val"]) and np.isfinite(rec["gap_test"])
     assert rec["oracle_val"] <= rec["J_val"] * (1 + 1e-6)
     assert "| Pendulum-cont | default |" in neural_pmp_budget.summary(records)
+
+
+def test_budget_script_takes_stored_oracle_means_only_for_the_same_states(tmp_path):
+    path = tmp_path / "oracle.json"
+    stored = {"env": "Pendulum-cont", "val": {"n": 6, "seed": 12345, "mean": 2.0},
+              "test": {"n": 6, "seed": 0, "mean": 4.0}}  # fmt: skip
+    path.write_text(json.dumps(stored))
+    kw = dict(n_val=6, n_test=6, val_seed=12345, test_seed=0, overrides=TINY_NO_SEED)
+    (rec,) = neural_pmp_budget.run("Pendulum-cont", [0], [None], **kw, oracle_means=path)
+    assert (rec["oracle_val"], rec["oracle_test"]) == (2.0, 4.0)
+    assert rec["gap_test"] == pytest.approx(rec["J_test"] / 4.0 - 1.0)
+    assert rec["oracle"] == str(path)
+    with pytest.raises(ValueError, match="n=6, seed=12345.*n=6, seed=1"):
+        neural_pmp_budget.run(
+            "Pendulum-cont", [0], [None], **dict(kw, val_seed=1), oracle_means=path
+        )
+    with pytest.raises(ValueError, match="'Pendulum-cont', not 'CartPole-cont'"):
+        neural_pmp_budget.run("CartPole-cont", [0], [None], **kw, oracle_means=path)
 
 
 def test_speed_rows_control_the_threads(monkeypatch):

@@ -8,9 +8,11 @@ preset's ``learn(None)``). Each trained model is evaluated in the true dynamics 
   the defaults were chosen on, and
 * **test** states: the benchmark's own (``--test-seed`` 0, 2000 states), reported only,
 
-each against the oracle solved on the same states. Prints one JSON line per run and a
-summary table (mean gap over seeds and the worst seed); ``--out`` writes the JSON,
-``--docs`` a markdown page.
+each against the oracle solved on the same states (or, with ``--oracle-means FILE``, its
+stored means for exactly those states, for problems whose oracle takes hours; the file
+names the env and each split's state count and rng seed, and a mismatch is an error).
+Prints one JSON line per run and a summary table (mean gap over seeds and the worst seed);
+``--out`` writes the JSON, ``--docs`` a markdown page.
 
 Run: ``python -m pmp_agents.benchmark.neural_pmp_budget --envs Pendulum-cont CartPole-cont
 --seeds 0 1 2 3 4 --budgets default 25000 50000 100000 200000``.
@@ -59,6 +61,40 @@ def _oracle(problem, q0: torch.Tensor) -> torch.Tensor:
     return solve_oracle(problem, q0).total_cost
 
 
+def load_oracle_means(
+    path: Path, env_id: str, splits: dict[str, tuple[int, int]]
+) -> dict[str, float]:
+    """Stored oracle means ``{split: J*}`` from ``path``, checked against this run.
+
+    The file is JSON ``{"env": id, "val": {"n": N, "seed": S, "mean": J*}, "test": {...}}``;
+    ``splits`` maps each split to the ``(n, seed)`` of this run's states. Raises
+    ``ValueError`` naming the field where the file was made for other states.
+    """
+    stored = json.loads(Path(path).read_text())
+    if stored.get("env") != env_id:
+        raise ValueError(
+            f"{path} holds oracle means for env {stored.get('env')!r}, not {env_id!r}; "
+            "pass --oracle-means only with the env it was solved on."
+        )
+    means = {}
+    for split, (n, seed) in splits.items():
+        entry = stored.get(split)
+        if not isinstance(entry, dict) or "mean" not in entry:
+            raise ValueError(
+                f"{path} has no {split!r} entry with a 'mean'; expected "
+                f'{{"{split}": {{"n": {n}, "seed": {seed}, "mean": J*}}}}.'
+            )
+        if (entry.get("n"), entry.get("seed")) != (n, seed):
+            raise ValueError(
+                f"{path}: the {split} oracle was solved on n={entry.get('n')}, "
+                f"seed={entry.get('seed')}; this run's {split} states are n={n}, seed={seed}. "
+                f"Use --n-{split} {entry.get('n')} and --{split}-seed {entry.get('seed')}, or "
+                "drop --oracle-means to solve the oracle."
+            )
+        means[split] = float(entry["mean"])
+    return means
+
+
 def run(
     env_id: str,
     seeds: Sequence[int],
@@ -68,8 +104,10 @@ def run(
     val_seed: int,
     test_seed: int,
     overrides: dict[str, Any],
+    oracle_means: Path | None = None,
 ) -> list[dict[str, Any]]:
-    """Train and evaluate every (budget, seed); return one record per run."""
+    """Train and evaluate every (budget, seed); return one record per run (``oracle_means``:
+    a file for :func:`load_oracle_means` instead of solving the oracle)."""
     from pmp_agents import NeuralPMP
     from pmp_agents.evaluation import rollout_model
 
@@ -79,7 +117,11 @@ def run(
         "test": problem.sample_initial_states(n_test, "test", np.random.default_rng(test_seed)),
     }
     sets = {k: v.double() for k, v in sets.items()}
-    oracle = {k: float(_oracle(problem, q0).mean()) for k, q0 in sets.items()}
+    if oracle_means is None:
+        oracle = {k: float(_oracle(problem, q0).mean()) for k, q0 in sets.items()}
+    else:
+        splits = {"val": (n_val, val_seed), "test": (n_test, test_seed)}
+        oracle = load_oracle_means(oracle_means, env_id, splits)
     zero = {k: _zero_control_cost(problem, q0) for k, q0 in sets.items()}
     records = []
     for budget in budgets:
@@ -92,6 +134,7 @@ def run(
                 "env": env_id, "budget": budget or "default", "seed": seed,
                 "train_s": round(train_s, 1), "counts": model.access_counts,
                 "overrides": overrides,
+                "oracle": "solved" if oracle_means is None else str(oracle_means),
             }  # fmt: skip
             for name, q0 in sets.items():
                 j = float(rollout_model(model, problem, q0).total_cost.mean())
@@ -146,6 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--n-test", type=int, default=2000, help="test states")
     parser.add_argument("--val-seed", type=int, default=12345)
     parser.add_argument("--test-seed", type=int, default=0)
+    parser.add_argument(
+        "--oracle-means", type=Path, default=None,
+        help="JSON of stored oracle means for these states instead of solving the oracle",
+    )  # fmt: skip
     parser.add_argument("--set", nargs="*", default=[], help="NeuralPMP overrides KEY=JSON")
     parser.add_argument("--out", type=Path, default=None, help="JSON lines output")
     parser.add_argument("--docs", type=Path, default=None, help="markdown summary output")
@@ -161,7 +208,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     for env_id in args.envs:
         records += run(
             env_id, args.seeds, budgets, args.n_val, args.n_test, args.val_seed,
-            args.test_seed, overrides,
+            args.test_seed, overrides, args.oracle_means,
         )  # fmt: skip
         if args.out is not None:
             args.out.parent.mkdir(parents=True, exist_ok=True)
