@@ -240,6 +240,7 @@ def test_cli_writes_all_outputs_and_regenerates(tmp_path, standins, capsys):
     res = load_results(out / "results.json")
     assert res.config.quick and res.config.n_test == 30 and res.config.budget == 12_000
     assert res.config.seeds == [0] and res.config.engine == "inline"
+    assert res.config.bootstrap_reps == 200  # --quick's; the full run's is 2000
     assert res.command[-3:] == ["--quiet", "--engine", "inline"]
     # regenerating from the JSON rewrites the same tables without running anything
     (out / "results.md").unlink()
@@ -295,9 +296,10 @@ def test_quick_real_baseline_rows(tmp_path):
 
 @pytest.mark.slow
 def test_full_quick_run_every_row(tmp_path):
-    """`--quick` with every row on the paper's three envs: nothing fails, all outputs exist."""
+    """`--quick` with every row on the paper's three envs: nothing fails, all outputs exist
+    (inline: one process beside the other test worker; Ray's engine is tests/test_benchmark_ray)."""
     out = tmp_path / "quick"
-    assert main(["--quick", "--out", str(out), "--quiet"]) == 0
+    assert main(["--quick", "--out", str(out), "--quiet", "--engine", "inline"]) == 0
     res = load_results(out)
     assert [e.spec.env_id for e in res.envs] == [
         "MountainCar-cont",
@@ -384,6 +386,15 @@ def test_row_progress_lines_with_an_eta():
     model.learn(640, callback=RowProgress(lines.append, "ppo"))
     assert 9 <= len(lines) <= 11 and all("ETA" in line for line in lines), lines
     assert lines[-1].startswith("ppo: 100% of 640 timesteps")
+
+
+def test_bootstrap_reps_default_quick_and_bad_values():
+    assert BenchmarkConfig().bootstrap_reps == 2000
+    assert BenchmarkConfig(quick=True).bootstrap_reps == 200
+    assert BenchmarkConfig(quick=True, bootstrap_reps=500).bootstrap_reps == 500
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match=f"bootstrap_reps must be an int >= 1; received {bad}"):
+            BenchmarkConfig(bootstrap_reps=bad)
 
 
 def test_quick_help_lists_the_values_it_sets():

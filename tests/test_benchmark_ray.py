@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 ray = pytest.importorskip("ray")
+pytestmark = pytest.mark.xdist_group("ray")  # one local Ray cluster at a time (pyproject)
 
 from pmp_agents.benchmark.config import BenchmarkConfig  # noqa: E402
 from pmp_agents.benchmark.grid import run_benchmark  # noqa: E402

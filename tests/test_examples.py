@@ -37,6 +37,7 @@ def test_custom_problem_example():
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")  # the benchmark's default engine starts a local Ray cluster
 def test_compare_pendulum_example(tmp_path, capsys):
     results = _load_example("compare_pendulum").run(
         ["--quick", "--n-test", "60", "--out", str(tmp_path)]

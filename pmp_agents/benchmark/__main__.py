@@ -125,6 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-test", type=int, default=None, help="test states (default 2000).")
     p.add_argument("--test-seed", type=int, default=0, help="seed of the test states.")
     p.add_argument("--stats-seed", type=int, default=0, help="seed of the bootstrap draws.")
+    p.add_argument(
+        "--bootstrap-reps", type=int, default=None,
+        help="rliable bootstrap resamples of the aggregates (default 2000; --quick: 200).",
+    )  # fmt: skip
     p.add_argument("--oracle-restarts", type=int, default=None)
     p.add_argument("--oracle-iters", type=int, default=None, help="oracle iterations.")
     p.add_argument(
@@ -197,6 +201,8 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         extra["curve_budgets"] = list(args.curve_budgets)
     if args.n_curve is not None:
         extra["n_curve"] = args.n_curve
+    if args.bootstrap_reps is not None:
+        extra["bootstrap_reps"] = args.bootstrap_reps
     if args.neuralpmp_params:
         from pmp_agents.tune import read_params
 
@@ -248,7 +254,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if "budget_to_gap" not in (results.aggregates or {}):  # written before it existed
             from pmp_agents.benchmark.aggregate import aggregate_results
 
-            results.aggregates = aggregate_results(results, seed=results.config.stats_seed)
+            results.aggregates = aggregate_results(
+                results, seed=results.config.stats_seed, reps=results.config.bootstrap_reps
+            )
         out = Path(args.out) if "--out" in argv_list else Path(args.from_json).parent
         paths = write_outputs(results, out, docs=args.docs, tensorboard=False)
         for name, path in paths.items():

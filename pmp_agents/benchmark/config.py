@@ -186,6 +186,8 @@ class BenchmarkConfig:
     :param n_test: number of test states (the paper: 2000).
     :param test_seed: seed of the test states.
     :param stats_seed: seed of the bootstrap draws.
+    :param bootstrap_reps: rliable's stratified-bootstrap resamples of the aggregates over
+        seeds and envs (IQM, profiles, probability of improvement, budget to 1 %).
     :param n_replicates: adjusted-variance replicates (the paper: 1000).
     :param n_resamples: CI resamples (10,000).
     :param ci_level: CI coverage.
@@ -225,6 +227,7 @@ class BenchmarkConfig:
     n_test: int = 2000
     test_seed: int = 0
     stats_seed: int = 0
+    bootstrap_reps: int = 2000
     n_replicates: int = 1000
     n_resamples: int = 10_000
     ci_level: float = 0.95
@@ -258,6 +261,12 @@ class BenchmarkConfig:
             )
         if self.max_failures < 0:
             raise ValueError(f"max_failures must be >= 0; received {self.max_failures}.")
+        if isinstance(self.bootstrap_reps, bool) or not (
+            isinstance(self.bootstrap_reps, int) and self.bootstrap_reps >= 1
+        ):
+            raise ValueError(
+                f"bootstrap_reps must be an int >= 1; received {self.bootstrap_reps!r}."
+            )
 
     def env_specs(self) -> list[EnvSpec]:
         return [e if isinstance(e, EnvSpec) else EnvSpec.parse(e) for e in self.envs]
@@ -294,6 +303,8 @@ QUICK_SETTINGS: dict[str, Any] = {
     "oracle_restarts": 1,
     "oracle_max_iters": 40,
     "save_models": False,
+    # rliable's bootstrap over one seed is for the outputs' shape only (2000: ~90 s here)
+    "bootstrap_reps": 200,
 }
 _FIELD_DEFAULTS = {
     "n_test": 2000,
@@ -305,6 +316,7 @@ _FIELD_DEFAULTS = {
     "oracle_restarts": None,
     "oracle_max_iters": None,
     "save_models": True,
+    "bootstrap_reps": 2000,
 }
 
 

@@ -376,7 +376,7 @@ def run_benchmark(
         created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
         command=command,
     )
-    results.aggregates = aggregate_results(results, seed=cfg.stats_seed)
+    results.aggregates = aggregate_results(results, seed=cfg.stats_seed, reps=cfg.bootstrap_reps)
     if write:
         write_outputs(results, out, docs=cfg.docs)
     return results
