@@ -558,8 +558,12 @@ class NeuralPMP(BaseAlgorithm):
         trainer = self._forward_trainer()
         trainer.record = self.logger.record_mean
         t_start, steps_at_start = time.time(), self.num_timesteps
+        rollouts_at_start = self._counts.rollout_evaluations
+        warmup_left = cfg.warmup_iterations + 1 - self._iterations["forward"]
+        needed = self._forward_estimate(warmup_left) if warmup_left > 0 else 0
         pol.use_decoder_hamiltonian = False
         keep_going = True
+        budget_ended = False
         if self._iterations["forward"] == 0 and cfg.normalize:
             before = self._counts.total
             gen = torch.Generator().manual_seed(self.seed or 0)
@@ -578,6 +582,7 @@ class NeuralPMP(BaseAlgorithm):
                 and done > 0
                 and (self.num_timesteps + upcoming + reserve > budget)
             ):
+                budget_ended = True
                 break
             callback.on_rollout_start()
             before = self._counts.total
@@ -595,6 +600,11 @@ class NeuralPMP(BaseAlgorithm):
                 self._dump("forward", t_start, steps_at_start)
         if done > 0 and not evaluated_last:
             self._evaluate_and_keep(callback)
+        if budget_ended and self._iterations["forward"] <= cfg.warmup_iterations:
+            self._warn_warmup_not_done(
+                budget, self.num_timesteps - steps_at_start,
+                self._counts.rollout_evaluations - rollouts_at_start, steps_at_start + needed,
+            )  # fmt: skip
         if cfg.keep_best and self._best is not None:
             pol.load_state_dict(self._best["state"])
         self._best = None
@@ -603,6 +613,20 @@ class NeuralPMP(BaseAlgorithm):
         pol.use_decoder_hamiltonian = "backward" in self._completed
         self._dump("forward", t_start, steps_at_start)
         return not keep_going
+
+    def _warn_warmup_not_done(self, budget: int, spent: int, rollouts: int, needed: int) -> None:
+        """The budget ended phase 1 inside the warm-up: say what was not trained and why."""
+        cfg = self.config
+        warnings.warn(
+            f"the budget of {budget:,} counted evaluations ended phase 1 after "
+            f"{self._iterations['forward']} iterations, inside the {cfg.warmup_iterations}-"
+            "iteration warm-up that fits h_θ alone: P_φ was not trained and no cost search "
+            f"ran. {rollouts:,} of the {spent:,} evaluations went to true rollouts (the scale "
+            f"fit and the validation; their cost grows with the {self._access.num_steps} "
+            f"control steps). To fix, pass total_timesteps >= about {needed:,} (the warm-up "
+            "and the first cost search), or lower warmup_iterations or n_validation_states.",
+            stacklevel=6,  # the caller of learn (through _run_forward, _learn, the wrapper)
+        )
 
     def _run_backward(self, callback, log_interval) -> None:
         pol = self.policy

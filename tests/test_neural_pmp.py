@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -110,6 +113,25 @@ def test_budget_is_respected_and_spent():
     assert model.num_timesteps == model.access_counts["total"]
     with pytest.raises(ValueError, match="below one phase-1 iteration"):
         NeuralPMP("Pendulum-cont", **TINY).learn(100)
+
+
+def test_a_budget_that_ends_inside_the_warm_up_warns_and_names_enough():
+    """MountainCarLong-cont at 160k ended inside the warm-up (session 13): no P_φ, no search.
+    The warning says so with the rollouts' share and a budget that gets past it, which does."""
+    kw = dict(TINY, forward_iterations=10_000, warmup_iterations=20, search_interval=5)
+    with pytest.warns(UserWarning, match=r"inside the 20-iteration warm-up") as caught:
+        short = NeuralPMP("Pendulum-cont", **kw).learn(8_000, phase="forward")
+    assert short._iterations["forward"] <= 20
+    (record,) = [w for w in caught if "warm-up" in str(w.message)]
+    message = str(record.message)
+    assert record.filename == __file__  # points at the caller of learn
+    rollouts = f"{short.access_counts['rollout_evaluations']:,} of the {short.num_timesteps:,}"
+    assert rollouts in message, message
+    needed = int(re.search(r">= about ([\d,]+)", message).group(1).replace(",", ""))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        enough = NeuralPMP("Pendulum-cont", **kw).learn(needed, phase="forward")
+    assert enough._iterations["forward"] > 20
 
 
 def test_same_seed_same_losses_and_weights():
