@@ -603,7 +603,7 @@ class NeuralPMP(BaseAlgorithm):
         if budget_ended and self._iterations["forward"] <= cfg.warmup_iterations:
             self._warn_warmup_not_done(
                 budget, self.num_timesteps - steps_at_start,
-                self._counts.rollout_evaluations - rollouts_at_start, steps_at_start + needed,
+                self._counts.rollout_evaluations - rollouts_at_start, needed,
             )  # fmt: skip
         if cfg.keep_best and self._best is not None:
             pol.load_state_dict(self._best["state"])
