@@ -52,7 +52,10 @@ class NeuralPMPConfig:
     :param batch_size: ``q0`` per iteration (paper 32); also the pool states per cost search.
     :param hamiltonian_batch_size: replay tuples per ``h_θ`` step.
     :param gradient_steps: ``h_θ`` steps per iteration.
-    :param buffer_size: replay capacity (FIFO; not saved).
+    :param buffer_size: replay capacity (FIFO; not saved). The local memory (local samples
+        and plan nodes) holds ``buffer_size / 4`` rows, or one round of plan queries and
+        one search interval of local samples where that is more (``N > 106`` at the
+        defaults; :func:`~pmp_agents.training.tuples.local_capacity`).
     :param hamiltonian_learning_rate: Adam rate of ``h_θ`` (None: ``learning_rate``).
     :param hamiltonian_lr_outputs: the structured ``h_θ``'s rate is
         ``hamiltonian_learning_rate × min(1, √(hamiltonian_lr_outputs / k))`` with
@@ -79,7 +82,10 @@ class NeuralPMPConfig:
         trajectories are where an optimistic model is wrong.
     :param keep_best: keep the phase-1 checkpoint with the lowest true-dynamics J on the
         validation states (their rollouts are counted).
-    :param n_validation_states: validation states (test distribution, the learner's own seed).
+    :param n_validation_states: validation states (test distribution, the learner's own
+        seed). None (default): ``min(32, max(8, 2048 // N))`` at ``N`` control steps, so
+        that one validation rolls out at most about 2,048 state-steps (32 states up to
+        ``N = 64``; 10 at ``N = 200``); see :meth:`validation_states`.
     :param eval_interval: iterations between validation evaluations.
     :param forward_iterations: phase-1 iterations of ``learn(None)``.
     :param warmup_iterations: first phase-1 iterations that fit ``h_θ`` only.
@@ -133,7 +139,7 @@ class NeuralPMPConfig:
     local_dynamics_fit: float = 1000.0
     plan_queries: int = 32
     keep_best: bool = True
-    n_validation_states: int = 32
+    n_validation_states: int | None = None
     eval_interval: int = 100
     forward_iterations: int = 400
     warmup_iterations: int = 100
@@ -159,6 +165,14 @@ class NeuralPMPConfig:
                 f"{', '.join(sorted(valid))}."
             )
         return dataclasses.replace(self, **changes).validate()
+
+    def validation_states(self, num_steps: int) -> int:
+        """Validation states at ``num_steps`` control steps: ``n_validation_states``, or for
+        None ``min(32, max(8, 2048 // num_steps))`` (its rollouts' cost stays about 2,048
+        state-steps instead of growing with the horizon)."""
+        if self.n_validation_states is not None:
+            return self.n_validation_states
+        return min(32, max(8, 2048 // max(int(num_steps), 1)))
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -187,7 +201,7 @@ class NeuralPMPConfig:
                 raise ValueError(f"{name} must be a finite weight >= 0; received {value!r}.")
         positive = (
             "n_train_states", "batch_size", "hamiltonian_batch_size", "gradient_steps",
-            "buffer_size", "search_interval", "n_validation_states", "eval_interval",
+            "buffer_size", "search_interval", "eval_interval",
             "substeps", "act_sweep_iterations", "act_control_nodes",
         )  # fmt: skip
         non_negative = (
@@ -200,6 +214,13 @@ class NeuralPMPConfig:
                 value = getattr(self, name)
                 if isinstance(value, bool) or not isinstance(value, int) or value < low:
                     raise ValueError(f"{name} must be an integer >= {low}; received {value!r}.")
+        n_val = self.n_validation_states
+        if n_val is not None and (
+            isinstance(n_val, bool) or not isinstance(n_val, int) or n_val < 1
+        ):
+            raise ValueError(
+                f"n_validation_states must be a positive integer or None; received {n_val!r}."
+            )
         if self.act_sweep_substeps is not None and (
             not isinstance(self.act_sweep_substeps, int) or self.act_sweep_substeps < 1
         ):

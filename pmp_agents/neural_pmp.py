@@ -345,7 +345,7 @@ class NeuralPMP(BaseAlgorithm):
             self.config.n_train_states, "train", np.random.default_rng(seed)
         )
         self._validation_states = self._access.initial_states(
-            self.config.n_validation_states,
+            self.config.validation_states(pb.num_steps),
             "validation",
             np.random.default_rng(seed + _VALIDATION_SEED_OFFSET),
         )
@@ -448,7 +448,7 @@ class NeuralPMP(BaseAlgorithm):
 
     def _evaluation_cost(self) -> int:
         acc = self._access
-        return self.config.n_validation_states * acc.num_steps * acc.evaluations_per_step
+        return self._validation_states.shape[0] * acc.num_steps * acc.evaluations_per_step
 
     # ------------------------------------------------------------------ learn
     @single_threaded

@@ -14,7 +14,8 @@ from pmp_agents.envs import ControlEnv, DoubleIntegratorProblem, PendulumProblem
 from pmp_agents.envs.access import SystemAccess
 from pmp_agents.envs.lqr_n import zoh_discretise
 from pmp_agents.evaluation import rollout_model
-from pmp_agents.training.scales import control_span
+from pmp_agents.training.scales import control_span, fit_scales, scale_cost
+from pmp_agents.training.tuples import TupleData, local_capacity
 
 
 def _zoh_riccati_cost(pb: DoubleIntegratorProblem, q0: torch.Tensor) -> np.ndarray:
@@ -195,3 +196,45 @@ def test_structured_hamiltonian_rate_shrinks_with_its_output_width():
     assert rate(NeuralPMP("LQR-n32", preset="paper")) == pytest.approx(1e-3)
     with pytest.raises(ValueError, match="hamiltonian_lr_outputs must be an integer >= 0"):
         NeuralPMP("LQR-n32", hamiltonian_lr_outputs=-1)
+
+
+# ---------------------------------------------------------------- costs that grow with N
+def test_one_round_of_plan_queries_keeps_the_local_samples_at_long_horizons():
+    """At ``N = 200`` (``MountainCarLong-cont``) one round of plan queries is 6,400 nodes;
+    v0.7's local memory held ``buffer_size / 4 = 5,000`` rows, so each round evicted every
+    local sample. Now it holds a round of plans and a search interval of local samples; at
+    ``N ≤ 106`` (every other registered id) the capacity is the old one."""
+    cfg = NeuralPMP("Pendulum-cont").config
+    assert local_capacity(cfg, 20) == local_capacity(cfg, 106) == cfg.buffer_size // 4
+    assert local_capacity(cfg, 200) == 32 * 200 + 2 * 32 * 25
+    model = NeuralPMP("MountainCarLong-cont", seed=0)
+    data = TupleData(model.config, model.policy, model._access)
+    data.push_local(model._pool[:32])  # 64 rows: a random control and the box centre each
+    q = model._pool[:32, None, :].expand(-1, 200, -1).contiguous()
+    assert data.push_plan(q, torch.zeros_like(q)) == 6400
+    anchor = data.local.column("anchor")[:, 0]
+    assert int((anchor > -0.5).sum()) == 64 and int((anchor < -0.5).sum()) == 6400
+
+
+def test_validation_and_scale_rollouts_cost_state_steps_not_states_times_the_horizon():
+    """``n_validation_states=None`` is 32 states up to ``N = 64`` control steps and
+    ``2048 // N`` beyond (at least 8); the scale fit rolls out 16 states up to ``N = 64``
+    and ``1024 // N`` beyond (at least 2). Both are what ``learn`` counts."""
+    cfg = NeuralPMP("Pendulum-cont").config
+    assert cfg.n_validation_states is None
+    assert [cfg.validation_states(n) for n in (20, 64, 100, 200, 1000)] == [32, 32, 20, 10, 8]
+    assert cfg.replace(n_validation_states=50).validation_states(200) == 50
+    for bad in (0, True, 1.5):
+        with pytest.raises(ValueError, match="n_validation_states must be a positive integer"):
+            cfg.replace(n_validation_states=bad)
+    for env_id, states, validation in (("Pendulum-cont", 16, 32), ("MountainCarLong-cont", 5, 10)):
+        model = NeuralPMP(env_id, seed=0)
+        acc = model._access
+        assert model._validation_states.shape[0] == validation
+        per_state = acc.num_steps * acc.evaluations_per_step
+        assert model._evaluation_cost() == validation * per_state
+        before = dict(model.access_counts)
+        fit_scales(acc, model._pool, model.policy, torch.Generator().manual_seed(0), 32)
+        spent = {k: v - before[k] for k, v in model.access_counts.items()}
+        assert spent["rollout_evaluations"] == 3 * states * per_state  # three constant controls
+        assert spent["total"] <= scale_cost(acc, 640, 32)

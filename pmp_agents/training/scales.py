@@ -17,12 +17,21 @@ __all__ = ["control_span", "fit_scales", "scale_cost"]
 #: ``c ± span`` (:func:`control_span`)
 _CONTROLS = (0.0, 1.0, -1.0)
 _ROLLOUT_STATES = 16
+#: state-steps of each scale rollout batch: 16 states up to ``N = 64`` control steps, fewer
+#: (at least 2) beyond, so that the fit's counted cost does not grow with ``N``
+_ROLLOUT_STATE_STEPS = 1024
 _PROBE_STATES = 256
+
+
+def _rollout_states(access: SystemAccess, pool_size: int, batch_size: int) -> int:
+    """Train states of the scale rollouts: ``min(16, batch, pool, max(2, 1024 // N))``."""
+    by_steps = max(2, _ROLLOUT_STATE_STEPS // max(access.num_steps, 1))
+    return max(1, min(_ROLLOUT_STATES, pool_size, batch_size, by_steps))
 
 
 def scale_cost(access: SystemAccess, pool_size: int, batch_size: int = _ROLLOUT_STATES) -> int:
     """Counted evaluations of :func:`fit_scales` (an upper bound)."""
-    states = min(_ROLLOUT_STATES, pool_size, batch_size)
+    states = _rollout_states(access, pool_size, batch_size)
     rollouts = len(_CONTROLS) * states * access.num_steps * access.evaluations_per_step
     probes = min(_PROBE_STATES, len(_CONTROLS) * states * (access.num_steps + 1))
     return rollouts + probes * (access.control_dim + 1)
@@ -78,12 +87,14 @@ def fit_scales(
     :param pool: train states ``[P, n]``.
     :param policy: the :class:`~pmp_agents.policies.HamiltonianPolicy`.
     :param generator: draws the states (reproducible with the model's seed).
-    :param batch_size: the model's batch size: at most that many (and 16) rollout states.
+    :param batch_size: the model's batch size: at most that many rollout states (and 16,
+        and ``max(2, 1024 // N)`` at ``N`` control steps).
     :return: the control span ``[m]`` (:func:`control_span`), also stored in
         ``policy.control_span``.
     """
     n = access.state_dim
-    pick = torch.randperm(pool.shape[0], generator=generator)[: min(_ROLLOUT_STATES, batch_size)]
+    k = _rollout_states(access, pool.shape[0], batch_size)
+    pick = torch.randperm(pool.shape[0], generator=generator)[:k]
     starts = pool[pick]
     lo, hi = access.control_bounds(starts)
     centre = torch.zeros_like(lo).clamp(lo, hi)  # [m]: the box point of least control cost

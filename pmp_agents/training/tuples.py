@@ -20,7 +20,7 @@ from pmp_agents.envs.access import SystemAccess
 from pmp_agents.training.losses import regression_loss
 from pmp_agents.training.replay import ReplayMemory
 
-__all__ = ["TupleData"]
+__all__ = ["TupleData", "local_capacity"]
 
 _REPLAY_BOUND = 3.0  # bounded replay: states within this many q scales ...
 _COSTATE_BOUND = 6.0  # ... and costates within this many p scales (ours)
@@ -54,6 +54,20 @@ def _spread(x: torch.Tensor) -> torch.Tensor:
     return _floor(x.std(0))
 
 
+def local_capacity(cfg: NeuralPMPConfig, num_steps: int) -> int:
+    """Rows of the local memory: ``buffer_size / 4``, or more where one round of plan
+    queries (``plan_queries · N`` nodes) and the local samples of one search interval
+    (``2 · local_samples · search_interval``) do not fit in it.
+
+    Before v0.8 it was ``buffer_size / 4`` alone: at ``N = 200`` (``MountainCarLong-cont``)
+    each round of plan queries (6,400 nodes) replaced the whole memory (5,000 rows), local
+    samples included, and the fit forgot every state but the last plan's.
+    """
+    plan = cfg.plan_queries * num_steps
+    local = 2 * cfg.local_samples * cfg.search_interval
+    return max(cfg.buffer_size // 4, plan + local, 1)
+
+
 class TupleData:
     """The replay and local memories of phase 1 and the losses of ``h_θ`` on them.
 
@@ -65,7 +79,7 @@ class TupleData:
     def __init__(self, cfg: NeuralPMPConfig, policy, access: SystemAccess) -> None:
         self.cfg, self.policy, self.access = cfg, policy, access
         self.memory = ReplayMemory(cfg.buffer_size)
-        self.local = ReplayMemory(max(cfg.buffer_size // 4, 1))
+        self.local = ReplayMemory(local_capacity(cfg, access.num_steps))
         self.structured = hasattr(policy.hamiltonian, "parts")
 
     # ------------------------------------------------------------------ queries
