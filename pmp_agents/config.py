@@ -109,6 +109,9 @@ class NeuralPMPConfig:
     :param act_continuation_steps: where neither start of the acting sweep converges, solve
         again along this many initial states from a minimiser of the declared ``g`` to the
         state, each warm-started from the last (continuation; 0: off).
+    :param act_replan_interval: ``sweep_feedback`` modes: solve the extremal again from the
+        observed state every this many control intervals, warm-started from the kept plan
+        (0: keep the episode start's plan; costs one solve per re-plan in ``predict``).
     :param solver: ``"rk4"``, ``"odeint"`` or ``"odeint_adjoint"`` for training flows.
     :param solver_method: torchdiffeq method of the ``odeint`` solvers.
     :param substeps: RK4 steps per control interval of training flows.
@@ -151,6 +154,7 @@ class NeuralPMPConfig:
     act_sweep_iterations: int = 12
     act_control_nodes: int = 2
     act_continuation_steps: int = 8
+    act_replan_interval: int = 0
     solver: str = "rk4"
     solver_method: str | None = None
     substeps: int = 1
@@ -207,7 +211,7 @@ class NeuralPMPConfig:
         non_negative = (
             "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",
             "warmup_iterations", "backward_iterations", "hamiltonian_lr_outputs",
-            "act_continuation_steps",
+            "act_continuation_steps", "act_replan_interval",
         )  # fmt: skip
         for names, low in ((positive, 1), (non_negative, 0)):
             for name in names:

@@ -6,7 +6,9 @@ SB3's recurrent ``state``.
 * :class:`SweepFeedback` (ours): at the episode start solve the PMP boundary-value problem
   of the learned ``h`` (Newton + Riccati sweep, :mod:`pmp_agents.sweep`) and every interval
   apply the neighbouring-extremal costate ``p = p̂_k + S_k (q − q̂_k)`` at the observed
-  state; state rows ``(k, then q̂_j, p̂_j, S_j for every j < N)``.
+  state; state rows ``(k, then q̂_j, p̂_j, S_j for every j < N)``. With
+  ``replan_interval = K > 0`` it solves again from the observed state every ``K`` intervals
+  (warm-started from the kept plan) and acts on the new plan from there.
 
 Both take ``u*`` at the left end of the interval or (``midpoint=True``) half an interval
 along the learned flow. Interface: ``width`` (state columns after ``k``),
@@ -127,6 +129,9 @@ class SweepFeedback(_Controller):
     :param sweep_iterations: Newton iterations at most.
     :param continuation_steps: initial states of the continuation where no start converges
         (0: none).
+    :param replan_interval: solve again from the observed state at ``t_k`` for every ``k``
+        that is a positive multiple of it (:meth:`replan`; 0: never, the plan of the
+        episode start is kept).
     """
 
     def __init__(
@@ -135,12 +140,14 @@ class SweepFeedback(_Controller):
         sweep_substeps: int = 1,
         sweep_iterations: int = 12,
         continuation_steps: int = 8,
+        replan_interval: int = 0,
         **kw,
     ):
         super().__init__(*args, **kw)
         self.sweep_substeps = int(sweep_substeps)
         self.sweep_iterations = int(sweep_iterations)
         self.continuation_steps = int(continuation_steps)
+        self.replan_interval = int(replan_interval)
 
     @property
     def width(self) -> int:
@@ -288,9 +295,64 @@ class SweepFeedback(_Controller):
         rows[:, k0:] = torch.cat([q_hat, p_hat, gain.reshape(*gain.shape[:2], n * n)], -1)
         return rows.reshape(q0.shape[0], -1)
 
+    def replan(self, rows: torch.Tensor, k0: int, q_obs: torch.Tensor) -> torch.Tensor:
+        """The plan rows ``[B, width]`` with their part from ``t_{k0}`` solved again from
+        the observed states ``q_obs [B, n]`` (a new copy; the part before ``k0`` is kept).
+
+        Warm start: the kept plan shifted to ``q_obs`` (the shift ``δ = q_obs − q̂_{k0}``
+        fading linearly to zero at ``T``) with its neighbouring-extremal costates
+        ``p̂_j + S_j δ_j`` (linear between the control times on the sweep's finer grid).
+        Where that solve does not converge, :meth:`plan` from ``q_obs`` at ``t_{k0}`` (its
+        two starts and the continuation, ``P_φ`` taken deterministic); rows where neither
+        converges keep their plan. On MountainCarLong-cont the extremal of the learned ``h``
+        leaves the true path within tens of intervals (``docs/neural_pmp_generality.md``,
+        session 15), which the linear feedback alone does not correct.
+        """
+        n, b, s = self.n, q_obs.shape[0], self.sweep_substeps
+        steps = self.num_steps - k0
+        out = rows.clone()
+        plan = out.reshape(b, self.num_steps, 2 * n + n * n)
+        q_hat, p_hat = plan[:, k0:, :n], plan[:, k0:, n : 2 * n]
+        gain = plan[:, k0:, 2 * n :].reshape(b, steps, n, n)
+        fade = torch.linspace(1.0, 1.0 / steps, steps, dtype=q_obs.dtype)[None, :, None]
+        shift = (q_obs - q_hat[:, 0])[:, None] * fade
+        nodes_q = torch.cat([q_hat + shift, q_hat[:, -1:]], 1)  # [B, steps + 1, n]
+        nodes_p = p_hat + (gain @ shift[..., None])[..., 0]
+        nodes_p = torch.cat([nodes_p, p_hat[:, -1:]], 1)
+        frac = (torch.arange(s, dtype=q_obs.dtype) / s)[None, None, :, None]
+
+        def fine(x):  # [B, steps+1, n] -> [B, steps*s+1, n], linear between the nodes
+            inner = x[:, :-1, None] + frac * (x[:, 1:, None] - x[:, :-1, None])
+            return torch.cat([inner.reshape(b, steps * s, n), x[:, -1:]], 1)
+
+        times = self._times()[k0 * s :]
+        h = self.policy.acting_hamiltonian
+        ex = solve_extremal(
+            h, self.terminal_cost, q_obs, times, fine(nodes_q), fine(nodes_p),
+            max_iter=self.sweep_iterations,
+        )  # fmt: skip
+        idx = torch.arange(steps) * s
+        new = torch.cat([ex.q[:, idx], ex.p[:, idx], ex.gain[:, idx].reshape(b, steps, n * n)], -1)
+        ok = ex.converged & torch.isfinite(new).all(-1).all(-1)
+        if not bool(ok.all()):
+            rows_cold = torch.nonzero(~ok)[:, 0]
+            q_c, p_c, g_c, j_c = self.plan(q_obs[rows_cold], k0, True)
+            cold = torch.cat([q_c, p_c, g_c.reshape(rows_cold.numel(), steps, n * n)], -1)
+            new[rows_cold], ok[rows_cold] = cold, torch.isfinite(j_c)
+        plan[ok, k0:] = new[ok]
+        return out
+
     def act(self, rows: torch.Tensor, k: torch.Tensor, q_obs: torch.Tensor):
-        """``(u [B, m], rows)``: the plan is kept unchanged."""
+        """``(u [B, m], rows)``: the plan is kept, or solved again (:meth:`replan`) for the
+        rows whose ``k`` is a positive multiple of ``replan_interval``."""
         n, b = self.n, q_obs.shape[0]
+        if self.replan_interval > 0:
+            due = (k > 0) & (k % self.replan_interval == 0)
+            if bool(due.any()):
+                rows = rows.clone()
+            for kk in torch.unique(k[due]).tolist():
+                sel = due & (k == kk)
+                rows[sel] = self.replan(rows[sel], int(kk), q_obs[sel])
         plan = rows.reshape(b, self.num_steps, 2 * n + n * n)
         now = plan[torch.arange(b), k]
         q_k, p_k, s_k = now[:, :n], now[:, n : 2 * n], now[:, 2 * n :].reshape(b, n, n)
@@ -313,5 +375,6 @@ def make_controller(mode: str, policy, grid, terminal_cost, flow_kwargs, cfg, su
             sweep_substeps=cfg.act_sweep_substeps or substeps,
             sweep_iterations=cfg.act_sweep_iterations,
             continuation_steps=cfg.act_continuation_steps,
+            replan_interval=cfg.act_replan_interval,
         )  # fmt: skip
     return OpenLoop(policy, grid, terminal_cost, midpoint, flow_kwargs, cfg.act_control_nodes)

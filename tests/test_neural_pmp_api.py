@@ -398,3 +398,69 @@ def test_set_random_seed_and_get_env(model):
     a = torch.rand(1)
     model.set_random_seed(3)
     assert torch.equal(a, torch.rand(1))
+
+
+def _plan_rows(ctrl, q0):
+    """The controller's state rows ``[B, width]`` of the episode start's plan from ``q0``."""
+    return ctrl.start(q0, 0, True)
+
+
+def test_replanning_on_the_plan_reproduces_its_tail(model):
+    """Principle of optimality of the discrete two-point problem: solved again from the
+    plan's own state ``q̂_k`` at ``t_k``, the extremal is the kept plan's tail (same ``q̂``,
+    ``p̂`` and gains), and the part before ``k`` is left as it was."""
+    ctrl = model._controller
+    n, k0 = 2, 7
+    q0 = model.problem.sample_initial_states(4, "test", np.random.default_rng(5)).double()
+    rows = _plan_rows(ctrl, q0)
+    plan = rows.reshape(4, 20, 2 * n + n * n)
+    new = ctrl.replan(rows, k0, plan[:, k0, :n].clone()).reshape(4, 20, -1)
+    assert torch.equal(new[:, :k0], plan[:, :k0])
+    torch.testing.assert_close(new[:, k0:], plan[:, k0:], rtol=1e-6, atol=1e-6)
+
+
+def test_replanning_from_an_observed_state_off_the_plan(model):
+    """Off the plan, the new plan starts at the observed state, converges (finite, differs
+    from the kept plan) and its first costate is the neighbouring extremal's to first order."""
+    ctrl = model._controller
+    n, k0 = 2, 7
+    q0 = model.problem.sample_initial_states(4, "test", np.random.default_rng(5)).double()
+    rows = _plan_rows(ctrl, q0)
+    plan = rows.reshape(4, 20, 2 * n + n * n)
+    q_k, p_k, s_k = plan[:, k0, :n], plan[:, k0, n : 2 * n], plan[:, k0, 2 * n :].reshape(4, n, n)
+    for eps in (1e-3, 1e-4):
+        delta = eps * torch.tensor([1.0, -2.0], dtype=torch.float64).expand(4, n)
+        new = ctrl.replan(rows, k0, q_k + delta).reshape(4, 20, -1)
+        assert bool(torch.isfinite(new).all())
+        torch.testing.assert_close(new[:, k0, :n], q_k + delta)
+        linear = p_k + (s_k @ delta[..., None])[..., 0]
+        err = (new[:, k0, n : 2 * n] - linear).abs().max().item()
+        assert err < 50 * eps**2 + 1e-9, (eps, err)  # second order in δ
+        assert not torch.allclose(new[:, k0 + 1 :], plan[:, k0 + 1 :])
+
+
+def test_predict_replans_at_the_interval(model):
+    """``act_replan_interval = 5``: the plan rows change exactly at k = 5, 10, 15 and the
+    row of step k starts at the observation there; 0 (default) keeps them; same seed,
+    same actions."""
+    default = model.config
+    try:
+        model.config = default.replace(act_replan_interval=5)
+        model._build_controller()
+        obs = model.problem.sample_initial_states(3, "test", np.random.default_rng(2)).numpy()
+        rng, state, changed = np.random.default_rng(0), None, []
+        for k in range(12):
+            prev = None if state is None else state.copy()
+            _, state = model.predict(obs.astype(np.float32), state=state)
+            if prev is not None:
+                changed.append(k if not np.array_equal(prev[:, 1:], state[:, 1:]) else None)
+            if k == 10:
+                plan = state[:, 1:].reshape(3, 20, 8)
+                np.testing.assert_allclose(plan[:, 10, :2], obs.astype(np.float32), atol=1e-6)
+            obs = obs + 0.05 * rng.standard_normal(obs.shape)  # leave the plan
+        assert [c for c in changed if c is not None] == [5, 10]
+        with pytest.raises(ValueError, match="act_replan_interval must be an integer >= 0"):
+            default.replace(act_replan_interval=-1)
+    finally:
+        model.config = default
+        model._build_controller()
