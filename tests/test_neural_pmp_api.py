@@ -439,10 +439,10 @@ def test_replanning_from_an_observed_state_off_the_plan(model):
         assert not torch.allclose(new[:, k0 + 1 :], plan[:, k0 + 1 :])
 
 
-def test_predict_replans_at_the_interval(model):
-    """``act_replan_interval = 5``: the plan rows change exactly at k = 5, 10, 15 and the
-    row of step k starts at the observation there; 0 (default) keeps them; same seed,
-    same actions."""
+def test_predict_replans_at_the_interval(model, tmp_path):
+    """``act_replan_interval = 5``: the plan rows change exactly at k = 5 and 10, and the
+    row of step 10 starts at the observation there; saved and loaded, the same actions
+    and rows."""
     default = model.config
     try:
         model.config = default.replace(act_replan_interval=5)
@@ -459,6 +459,16 @@ def test_predict_replans_at_the_interval(model):
                 np.testing.assert_allclose(plan[:, 10, :2], obs.astype(np.float32), atol=1e-6)
             obs = obs + 0.05 * rng.standard_normal(obs.shape)  # leave the plan
         assert [c for c in changed if c is not None] == [5, 10]
+        model.save(tmp_path / "replan.zip")
+        loaded = NeuralPMP.load(tmp_path / "replan.zip")
+        assert loaded.config.act_replan_interval == 5
+        state5 = state.copy()
+        state5[:, 0] = 5
+        a1, s1 = model.predict(obs.astype(np.float32), state=state5)
+        a2, s2 = loaded.predict(obs.astype(np.float32), state=state5)
+        np.testing.assert_array_equal(a1, a2)
+        np.testing.assert_array_equal(s1, s2)
+        assert not np.array_equal(s1[:, 1:], state5[:, 1:])  # re-planned at k = 5
         with pytest.raises(ValueError, match="act_replan_interval must be an integer >= 0"):
             default.replace(act_replan_interval=-1)
     finally:
