@@ -113,7 +113,9 @@ def test_killed_driver_resumes_without_redoing(tmp_path, ray_cluster):
     ]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
+    # the first record comes within seconds on a quiet machine; CI beside 4 other jobs took
+    # more than 120 s (session 15), so wait long: the loop ends at the first record
+    deadline = time.time() + 900
     while time.time() < deadline and not _records(out):
         time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)
