@@ -400,11 +400,6 @@ def test_set_random_seed_and_get_env(model):
     assert torch.equal(a, torch.rand(1))
 
 
-def _plan_rows(ctrl, q0):
-    """The controller's state rows ``[B, width]`` of the episode start's plan from ``q0``."""
-    return ctrl.start(q0, 0, True)
-
-
 def test_replanning_on_the_plan_reproduces_its_tail(model):
     """Principle of optimality of the discrete two-point problem: solved again from the
     plan's own state ``q̂_k`` at ``t_k``, the extremal is the kept plan's tail (same ``q̂``,
@@ -412,7 +407,7 @@ def test_replanning_on_the_plan_reproduces_its_tail(model):
     ctrl = model._controller
     n, k0 = 2, 7
     q0 = model.problem.sample_initial_states(4, "test", np.random.default_rng(5)).double()
-    rows = _plan_rows(ctrl, q0)
+    rows = ctrl.start(q0, 0, True)  # the episode start's plan rows
     plan = rows.reshape(4, 20, 2 * n + n * n)
     new = ctrl.replan(rows, k0, plan[:, k0, :n].clone()).reshape(4, 20, -1)
     assert torch.equal(new[:, :k0], plan[:, :k0])
@@ -421,11 +416,12 @@ def test_replanning_on_the_plan_reproduces_its_tail(model):
 
 def test_replanning_from_an_observed_state_off_the_plan(model):
     """Off the plan, the new plan starts at the observed state, converges (finite, differs
-    from the kept plan) and its first costate is the neighbouring extremal's to first order."""
+    from the kept plan) and its first costate differs from the neighbouring extremal's
+    ``p̂_k + S_k δ`` by O(δ²)."""
     ctrl = model._controller
     n, k0 = 2, 7
     q0 = model.problem.sample_initial_states(4, "test", np.random.default_rng(5)).double()
-    rows = _plan_rows(ctrl, q0)
+    rows = ctrl.start(q0, 0, True)  # the episode start's plan rows
     plan = rows.reshape(4, 20, 2 * n + n * n)
     q_k, p_k, s_k = plan[:, k0, :n], plan[:, k0, n : 2 * n], plan[:, k0, 2 * n :].reshape(4, n, n)
     for eps in (1e-3, 1e-4):
