@@ -22,6 +22,10 @@ _LOSS_TYPES = ("mse", "smooth_l1")
 _STRUCTURES = ("auto", "mlp", "control_affine")
 _ACCESS = ("values", "jacobians")
 _SOLVERS = ("rk4", "odeint", "odeint_adjoint")
+#: beyond this many control steps the defaults re-plan every ``_LONG_REPLAN`` intervals
+#: (``act_replan_interval=None``); the same 64 as the scale fit's state window
+_LONG_HORIZON = 64
+_LONG_REPLAN = 5
 
 
 @dataclass(frozen=True)
@@ -112,6 +116,7 @@ class NeuralPMPConfig:
     :param act_replan_interval: ``sweep_feedback`` modes: solve the extremal again from the
         observed state every this many control intervals, warm-started from the kept plan
         (0: keep the episode start's plan; costs one solve per re-plan in ``predict``).
+        None: :meth:`replan_interval`, 0 up to ``N = 64`` control steps and 5 beyond.
     :param solver: ``"rk4"``, ``"odeint"`` or ``"odeint_adjoint"`` for training flows.
     :param solver_method: torchdiffeq method of the ``odeint`` solvers.
     :param substeps: RK4 steps per control interval of training flows.
@@ -154,7 +159,7 @@ class NeuralPMPConfig:
     act_sweep_iterations: int = 12
     act_control_nodes: int = 2
     act_continuation_steps: int = 8
-    act_replan_interval: int = 0
+    act_replan_interval: int | None = None
     solver: str = "rk4"
     solver_method: str | None = None
     substeps: int = 1
@@ -177,6 +182,15 @@ class NeuralPMPConfig:
         if self.n_validation_states is not None:
             return self.n_validation_states
         return min(32, max(8, 2048 // max(int(num_steps), 1)))
+
+    def replan_interval(self, num_steps: int) -> int:
+        """Re-planning interval at ``num_steps`` control steps: ``act_replan_interval``, or
+        for None 0 up to 64 steps (re-planning changes J by < 1e-4 there, at 1.2–2× the
+        evaluation time) and 5 beyond (``MountainCarLong-cont``, ``N = 200``: the closed
+        loop leaves the episode start's plan; ``docs/neural_pmp_generality.md``)."""
+        if self.act_replan_interval is not None:
+            return self.act_replan_interval
+        return 0 if int(num_steps) <= _LONG_HORIZON else _LONG_REPLAN
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -211,13 +225,18 @@ class NeuralPMPConfig:
         non_negative = (
             "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",
             "warmup_iterations", "backward_iterations", "hamiltonian_lr_outputs",
-            "act_continuation_steps", "act_replan_interval",
+            "act_continuation_steps",
         )  # fmt: skip
         for names, low in ((positive, 1), (non_negative, 0)):
             for name in names:
                 value = getattr(self, name)
                 if isinstance(value, bool) or not isinstance(value, int) or value < low:
                     raise ValueError(f"{name} must be an integer >= {low}; received {value!r}.")
+        k_re = self.act_replan_interval
+        if k_re is not None and (isinstance(k_re, bool) or not isinstance(k_re, int) or k_re < 0):
+            raise ValueError(
+                f"act_replan_interval must be an integer >= 0 or None; received {k_re!r}."
+            )
         n_val = self.n_validation_states
         if n_val is not None and (
             isinstance(n_val, bool) or not isinstance(n_val, int) or n_val < 1

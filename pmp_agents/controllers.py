@@ -375,6 +375,6 @@ def make_controller(mode: str, policy, grid, terminal_cost, flow_kwargs, cfg, su
             sweep_substeps=cfg.act_sweep_substeps or substeps,
             sweep_iterations=cfg.act_sweep_iterations,
             continuation_steps=cfg.act_continuation_steps,
-            replan_interval=cfg.act_replan_interval,
+            replan_interval=cfg.replan_interval(grid.numel() - 1),
         )  # fmt: skip
     return OpenLoop(policy, grid, terminal_cost, midpoint, flow_kwargs, cfg.act_control_nodes)

@@ -238,3 +238,45 @@ def test_validation_and_scale_rollouts_cost_state_steps_not_states_times_the_hor
         spent = {k: v - before[k] for k, v in model.access_counts.items()}
         assert spent["rollout_evaluations"] == 3 * states * per_state  # three constant controls
         assert spent["total"] <= scale_cost(acc, 640, 32)
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-cont", "MountainCarLong-cont"])
+def test_state_scales_come_from_the_first_64_steps_of_the_scale_rollouts(env_id):
+    """The state scale is the spread of the scale rollouts' states over their first 64
+    control steps: all of them on Pendulum-cont (``N = 20``, as before); at ``N = 200`` a
+    position scale near the optimal paths' span (``x ∈ [−1.44, 2.18]``), where all 200 steps
+    of a constant control give 9.3 (it drifts over the periodic hills)."""
+    model = NeuralPMP(env_id, seed=0)
+    acc, real, seen = model._access, model._access.rollout, []
+
+    def spy(q0, **kwargs):
+        seen.append(real(q0, **kwargs))
+        return seen[-1]
+
+    acc.rollout = spy
+    fit_scales(acc, model._pool, model.policy, torch.Generator().manual_seed(0), 32)
+    states = torch.cat([r.states for r in seen], 0)  # [3·B, N + 1, n]
+    window = states[:, :65].reshape(-1, states.shape[-1])
+    every = states.reshape(-1, states.shape[-1])
+    scale = model.policy.hamiltonian.q_scale
+    torch.testing.assert_close(scale, window.std(0))
+    if acc.num_steps <= 64:
+        torch.testing.assert_close(scale, every.std(0))
+    else:
+        assert float(every.std(0)[0]) > 5.0 and 0.5 < float(scale[0]) < 2.0
+
+
+def test_default_replan_interval_is_off_up_to_64_steps_and_five_beyond():
+    """``act_replan_interval=None`` (the default) keeps the episode start's plan up to
+    ``N = 64`` and re-plans every 5 intervals beyond; an explicit value is used as given,
+    and the acting controller gets the interval of its own grid."""
+    cfg = NeuralPMP("Pendulum-cont").config
+    assert cfg.act_replan_interval is None
+    assert [cfg.replan_interval(n) for n in (20, 64, 65, 200)] == [0, 0, 5, 5]
+    assert cfg.replace(act_replan_interval=0).replan_interval(200) == 0
+    assert cfg.replace(act_replan_interval=3).replan_interval(20) == 3
+    for bad in (-1, True, 2.0):
+        with pytest.raises(ValueError, match="act_replan_interval must be an integer >= 0 or None"):
+            cfg.replace(act_replan_interval=bad)
+    assert NeuralPMP("Pendulum-cont", seed=0)._controller.replan_interval == 0
+    assert NeuralPMP("MountainCarLong-cont", seed=0)._controller.replan_interval == 5

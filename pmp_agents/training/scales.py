@@ -21,6 +21,13 @@ _ROLLOUT_STATES = 16
 #: (at least 2) beyond, so that the fit's counted cost does not grow with ``N``
 _ROLLOUT_STATE_STEPS = 1024
 _PROBE_STATES = 256
+#: control steps of each scale rollout whose states set the scales (all of them up to
+#: ``N = 64``): over longer horizons a constant control drifts far beyond where any path
+#: goes (``MountainCarLong-cont``: over the periodic hills, a position scale of 9.3 where the
+#: optimal paths span ``x ∈ [−1.44, 2.18]``), and a row that varies across the paths' region
+#: (``v̇ = −0.0025 cos 3x``) is then a high-frequency function of the normalised input
+#: that the fit does not reach (``docs/neural_pmp_generality.md``, session 16)
+_SCALE_WINDOW = 64
 
 
 def _rollout_states(access: SystemAccess, pool_size: int, batch_size: int) -> int:
@@ -104,7 +111,7 @@ def fit_scales(
         u = u.expand(starts.shape[0], -1)
         ctrl = u[:, None, :].expand(-1, access.num_steps, -1).contiguous()
         res = access.rollout(starts, controls=ctrl)
-        states.append(res.states.reshape(-1, n))
+        states.append(res.states[:, : _SCALE_WINDOW + 1].reshape(-1, n))
         if frac == 0.0:
             finite = res.total_cost[torch.isfinite(res.total_cost)]
             cost_zero = float(finite.mean()) if finite.numel() else 1.0
