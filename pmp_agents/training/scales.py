@@ -1,8 +1,9 @@
 """Normalisation of the nets from counted data (ours): state, costate and output scales.
 
 The scales come from a few constant-control rollouts of train states in the true system
-(counted), values of ``f`` and forward differences of ``f`` in ``u`` at states of those
-rollouts (counted), and the declared costs (free). Nothing else of the true system is used.
+(counted; their states over the first ``_SCALE_WINDOW`` control steps set the scales),
+values of ``f`` and forward differences of ``f`` in ``u`` at states of those rollouts
+(counted), and the declared costs (free). Nothing else of the true system is used.
 """
 
 from __future__ import annotations
