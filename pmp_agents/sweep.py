@@ -42,6 +42,9 @@ __all__ = ["Extremal", "hamiltonian_hessian", "solve_extremal", "newton_minimise
 
 Hamiltonian = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
+#: step halvings of :func:`newton_minimiser`'s line search
+_MINIMISER_HALVINGS = 30
+
 
 @dataclass
 class Extremal:
@@ -93,21 +96,44 @@ def _h_grad_hess(h: Hamiltonian, z: torch.Tensor, n: int) -> tuple[torch.Tensor,
 
 
 def newton_minimiser(
-    fn: Callable[[torch.Tensor], torch.Tensor], q0: torch.Tensor, steps: int = 20
+    fn: Callable[[torch.Tensor], torch.Tensor], q0: torch.Tensor, steps: int = 50
 ) -> torch.Tensor:
-    """A minimiser of a row-wise ``fn: [B, n] -> [B]`` (e.g. the terminal cost ``g``) near
-    each row of ``q0 [B, n]``: damped Newton steps on ``fn`` (coordinates ``fn`` does not
-    depend on keep their value; rows whose step fails stay)."""
+    """A local minimiser of a row-wise ``fn: [B, n] -> [B]`` (e.g. the terminal cost ``g``)
+    near each row of ``q0 [B, n]``.
+
+    Newton steps on the Hessian with its eigenvalues replaced by their absolute values
+    (floored at ``1e-6`` of the largest), each halved until ``fn`` decreases by at least a
+    quarter of what that quadratic model predicts and ``fn`` descends at each quarter of
+    the step (so a step cannot jump across a ridge of ``fn`` into a far basin). Plain
+    Newton goes to the nearest *stationary* point, which is a maximum where ``q0`` sits
+    near one: from the hanging pole of ``CartPoleSwingUp-cont`` or ``Acrobot-cont`` it
+    returned the hanging state itself (``g = 20``), this the upright one (``g = 0``). Where
+    ``fn`` is convex near ``q0`` the steps are Newton's. Coordinates ``fn`` does not depend
+    on keep their value; rows with no decreasing step stay (so does a row that starts
+    exactly at a stationary point).
+    """
     q = q0.detach().clone()
-    eye = torch.eye(q0.shape[1], dtype=q0.dtype)
     for _ in range(steps):
         grad, hess = _autograd_grad_hess(fn, q)
-        scale = 1e-6 * (1.0 + hess.diagonal(dim1=1, dim2=2).abs().amax(1))
-        step, info = torch.linalg.solve_ex(hess + scale[:, None, None] * eye, grad[..., None])
-        step = torch.where((info == 0)[:, None], step[..., 0], torch.zeros_like(q))
-        q = q - torch.nan_to_num(step, nan=0.0, posinf=0.0, neginf=0.0)
         if float(grad.abs().max()) < 1e-10:
             break
+        ev, vec = torch.linalg.eigh(0.5 * (hess + hess.transpose(1, 2)))
+        ev = ev.abs().clamp_min(1e-6 * (1.0 + ev.abs().amax(1, keepdim=True)))
+        step = vec @ ((vec.transpose(1, 2) @ grad[..., None]) / ev[..., None])
+        step = torch.nan_to_num(step[..., 0], nan=0.0, posinf=0.0, neginf=0.0)
+        with torch.no_grad():
+            f0, slope = fn(q), (grad * step).sum(1)  # slope = stepᵀ|H|step: the predicted
+            t = torch.ones_like(f0)  # decrease of a step t·step is slope·(t − t²/2)
+            for _ in range(_MINIMISER_HALVINGS):
+                along = torch.stack(  # fn at 1/4, 2/4, 3/4, 4/4 of the step: descending?
+                    [fn(q - (k / 4) * t[:, None] * step) for k in range(1, 5)], 1
+                )
+                ok = f0 - along[:, -1] >= 0.25 * slope * (t - 0.5 * t * t)
+                ok &= (torch.diff(torch.cat([f0[:, None], along], 1), dim=1) <= 0).all(1)
+                if bool(ok.all()):
+                    break
+                t = torch.where(ok, t, 0.5 * t)
+        q = torch.where(ok[:, None], q - t[:, None] * step, q)
     return torch.where(torch.isfinite(q), q, q0)
 
 

@@ -9,7 +9,7 @@ from scipy.integrate import solve_ivp
 
 from pmp_agents.baselines.oracle import solve_oracle
 from pmp_agents.envs import get_problem, rollout
-from pmp_agents.sweep import hamiltonian_hessian, solve_extremal
+from pmp_agents.sweep import hamiltonian_hessian, newton_minimiser, solve_extremal
 
 # an unstable linear system (eigenvalues ±2) with l = qᵀQq + uᵀRu, g = qᵀGq
 A = torch.tensor([[0.0, 1.0], [4.0, 0.0]], dtype=torch.float64)
@@ -217,3 +217,40 @@ def test_closed_form_hessian_path_solves_as_autograd_does():
     assert bool(fast.converged.all()) and bool(slow.converged.all())
     assert torch.allclose(fast.q, slow.q, atol=1e-10) and torch.allclose(fast.p, slow.p, atol=1e-10)
     assert torch.allclose(fast.gain, slow.gain, atol=1e-8)
+
+
+@pytest.mark.parametrize("env_id", ["CartPoleSwingUp-cont", "Acrobot-cont"])
+def test_minimiser_of_g_leaves_the_hanging_maximum_for_the_nearest_upright(env_id):
+    """From the hanging test states (``g ≈ 20``, near a maximum of the cosine terms) the
+    minimiser ends upright (``g = 0``), not at the hanging stationary point plain Newton
+    finds, and a quarter-turn or less from the start in every angle but the one it swings
+    (the nearest upright, not one a turn further on)."""
+    prob = get_problem(env_id)
+    q0 = prob.sample_initial_states(64, "test", np.random.default_rng(1)).double()
+    goal = newton_minimiser(prob.terminal_cost, q0)
+    assert float(prob.terminal_cost(q0).min()) > 19.0
+    assert float(prob.terminal_cost(goal).max()) < 1e-12
+    moved = (goal - q0).abs()
+    if env_id == "CartPoleSwingUp-cont":  # θ: π ± 0.2 -> 0 or 2π
+        assert float(moved[:, 2].max()) < np.pi + 0.21
+        assert torch.allclose(torch.cos(goal[:, 2]), torch.ones(64, dtype=torch.float64))
+    else:  # θ1: ±0.2 -> ±π; the absolute angle of link 2 to ±π
+        assert float(moved[:, 0].max()) < np.pi + 0.21
+        assert float((goal[:, 0] + goal[:, 1] - q0[:, 0] - q0[:, 1]).abs().max()) < np.pi + 0.41
+    at_max = prob.sample_initial_states(1, "test", np.random.default_rng(1)).double() * 0
+    if env_id == "CartPoleSwingUp-cont":
+        at_max[0, 2] = np.pi
+    assert torch.equal(newton_minimiser(prob.terminal_cost, at_max), at_max)  # stationary: stays
+
+
+def test_minimiser_of_a_convex_quadratic_is_its_exact_minimiser():
+    """On ``g(q) = (q − c)ᵀ G (q − c)`` (ill-conditioned, 1 : 1e4) the steps are Newton's:
+    the exact ``c`` to rounding from any start."""
+    c = torch.tensor([0.3, -2.0, 5.0], dtype=torch.float64)
+    w = torch.tensor([1.0, 1e2, 1e4], dtype=torch.float64)
+
+    def g(q):
+        return ((q - c) ** 2 * w).sum(1)
+
+    q0 = torch.randn(8, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 10
+    assert torch.allclose(newton_minimiser(g, q0), c.expand(8, 3), rtol=0, atol=1e-12)
