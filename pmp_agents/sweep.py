@@ -102,15 +102,15 @@ def newton_minimiser(
     near each row of ``q0 [B, n]``.
 
     Newton steps on the Hessian with its eigenvalues replaced by their absolute values
-    (floored at ``1e-6`` of the largest), each halved until ``fn`` decreases by at least a
-    quarter of what that quadratic model predicts and ``fn`` descends at each quarter of
-    the step (so a step cannot jump across a ridge of ``fn`` into a far basin). Plain
-    Newton goes to the nearest *stationary* point, which is a maximum where ``q0`` sits
-    near one: from the hanging pole of ``CartPoleSwingUp-cont`` or ``Acrobot-cont`` it
-    returned the hanging state itself (``g = 20``), this the upright one (``g = 0``). Where
-    ``fn`` is convex near ``q0`` the steps are Newton's. Coordinates ``fn`` does not depend
-    on keep their value; rows with no decreasing step stay (so does a row that starts
-    exactly at a stationary point).
+    (floored at ``1e-6 · (1 + the largest)``), each halved until ``fn`` decreases by at
+    least a quarter of what that quadratic model predicts and ``fn`` descends at each
+    quarter of the step (so a step cannot jump across a ridge of ``fn`` into a far basin).
+    Plain Newton goes to the nearest *stationary* point, which is a maximum where ``q0``
+    sits near one: from the hanging pole of ``CartPoleSwingUp-cont`` or ``Acrobot-cont``
+    it returned the hanging state itself (``g = 20``); these steps reach the nearest
+    upright one (``g = 0``). Where ``fn`` is convex near ``q0`` the steps are Newton's.
+    Coordinates ``fn`` does not depend on keep their value; rows with no decreasing step
+    stay (so does a row that starts exactly at a stationary point).
     """
     q = q0.detach().clone()
     for _ in range(steps):
