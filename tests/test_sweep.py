@@ -237,7 +237,7 @@ def test_minimiser_of_g_leaves_the_hanging_maximum_for_the_nearest_upright(env_i
     else:  # θ1: ±0.2 -> ±π; the absolute angle of link 2 to ±π
         assert float(moved[:, 0].max()) < np.pi + 0.21
         assert float((goal[:, 0] + goal[:, 1] - q0[:, 0] - q0[:, 1]).abs().max()) < np.pi + 0.41
-    at_max = prob.sample_initial_states(1, "test", np.random.default_rng(1)).double() * 0
+    at_max = torch.zeros(1, prob.state_dim, dtype=torch.float64)
     if env_id == "CartPoleSwingUp-cont":
         at_max[0, 2] = np.pi
     assert torch.equal(newton_minimiser(prob.terminal_cost, at_max), at_max)  # stationary: stays
