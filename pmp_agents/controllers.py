@@ -151,8 +151,23 @@ class SweepFeedback(_Controller):
 
     @property
     def width(self) -> int:
+        return self.num_steps * self._node_width
+
+    @property
+    def _node_width(self) -> int:
+        """One control time's plan row: ``(q̂ [n], p̂ [n], S [n·n])``."""
+        return 2 * self.n + self.n * self.n
+
+    def _pack(self, q_hat, p_hat, gain) -> torch.Tensor:
+        """``[B, K, node width]`` rows from ``q̂, p̂ [B, K, n]`` and ``S [B, K, n, n]``."""
+        b, k = q_hat.shape[:2]
+        return torch.cat([q_hat, p_hat, gain.reshape(b, k, -1)], -1)
+
+    def _unpack(self, plan: torch.Tensor):
+        """``(q̂, p̂, S)`` of rows ``[B, K, node width]`` (views)."""
         n = self.n
-        return self.num_steps * (2 * n + n * n)
+        b, k = plan.shape[:2]
+        return plan[..., :n], plan[..., n : 2 * n], plan[..., 2 * n :].reshape(b, k, n, n)
 
     def _times(self) -> torch.Tensor:
         s, g = self.sweep_substeps, self.grid
@@ -169,11 +184,15 @@ class SweepFeedback(_Controller):
             run = (model_running_cost(h, qm, pm).reshape(b, -1) * tau).sum(1)
             return run + self.terminal_cost(ex.q[:, -1])
 
-    def _continuation(self, h, q0: torch.Tensor, times: torch.Tensor) -> Extremal:
+    def _continuation(
+        self, h, q0: torch.Tensor, times: torch.Tensor, origin=None, path=None
+    ) -> Extremal:
         """The extremal from ``q0 [B, n]`` reached by continuation in the initial state:
-        solve from ``q_g + λ (q0 − q_g)`` for ``λ = 1/K, 2/K, … 1`` (``q_g`` a minimiser of
-        ``g``, ``K = continuation_steps``), each solve warm-started by the last converged
-        one, its path shifted to the new start (the shift fading to zero at ``T``).
+        solve from ``q_g + λ (q0 − q_g)`` for ``λ = 1/K, 2/K, … 1`` (``q_g`` the ``origin``,
+        by default a minimiser of ``g``; ``K = continuation_steps``), each solve
+        warm-started by the last converged one, its path shifted to the new start (the
+        shift fading to zero at ``T``). ``path``: ``(q, p) [B, M+1, n]``, an extremal from
+        ``origin`` on ``times`` to warm-start the first solve (:meth:`replan`'s kept plan).
 
         Where a solve does not converge, the step in ``λ`` is halved (down to
         ``1/(K·2^_CONTINUATION_HALVINGS)``) and doubled again, up to ``1/K``, after each
@@ -183,7 +202,7 @@ class SweepFeedback(_Controller):
         quadrotor (session 10) a fixed schedule of 8 failed at ``λ = 7/8`` and ended at a
         stalled iterate whose gains reached 910; halving converges.
         """
-        goal = newton_minimiser(self.terminal_cost, q0)
+        goal = newton_minimiser(self.terminal_cost, q0) if origin is None else origin
         fade = torch.linspace(1.0, 0.0, times.numel(), dtype=q0.dtype)[None, :, None]
         b, k_steps = q0.shape[0], self.continuation_steps
         unit = 2**_CONTINUATION_HALVINGS  # λ in integer units of 1/(K·unit): exact
@@ -193,6 +212,9 @@ class SweepFeedback(_Controller):
         q_path = q0[:, None].expand(b, times.numel(), -1).clone()
         p_path = torch.zeros_like(q_path)
         solved = torch.zeros(b, dtype=torch.bool)  # a converged path to warm-start from
+        if path is not None:
+            q_path, p_path = path[0].clone(), path[1].clone()
+            solved[:] = True
         out = Extremal(
             q_path.clone(), p_path.clone(), torch.zeros(*q_path.shape, q0.shape[1]).to(q0),
             torch.full((b,), math.inf, dtype=q0.dtype), torch.zeros(b, dtype=torch.bool), 0,
@@ -289,10 +311,9 @@ class SweepFeedback(_Controller):
         return q_hat[:, nodes], p_hat[:, nodes], gain[:, nodes], j
 
     def start(self, q0: torch.Tensor, k0: int, deterministic: bool) -> torch.Tensor:
-        n = self.n
-        rows = torch.zeros(q0.shape[0], self.num_steps, 2 * n + n * n, dtype=q0.dtype)
+        rows = torch.zeros(q0.shape[0], self.num_steps, self._node_width, dtype=q0.dtype)
         q_hat, p_hat, gain, _ = self.plan(q0, k0, deterministic)
-        rows[:, k0:] = torch.cat([q_hat, p_hat, gain.reshape(*gain.shape[:2], n * n)], -1)
+        rows[:, k0:] = self._pack(q_hat, p_hat, gain)
         return rows.reshape(q0.shape[0], -1)
 
     def replan(self, rows: torch.Tensor, k0: int, q_obs: torch.Tensor) -> torch.Tensor:
@@ -302,18 +323,24 @@ class SweepFeedback(_Controller):
         Warm start: the kept plan shifted to ``q_obs`` (the shift ``δ = q_obs − q̂_{k0}``
         fading linearly to zero at ``T``) with its neighbouring-extremal costates
         ``p̂_j + S_j δ_j`` (linear between the control times on the sweep's finer grid).
-        Where that solve does not converge, :meth:`plan` from ``q_obs`` at ``t_{k0}`` (its
-        two starts and the continuation, ``P_φ`` taken deterministic); rows where neither
-        converges keep their plan. On MountainCarLong-cont the extremal of the learned ``h``
-        leaves the true path within tens of intervals (``docs/neural_pmp_generality.md``,
-        session 15), which the linear feedback alone does not correct.
+        Where that solve does not converge, two more: continuation in the initial state
+        from the kept plan's ``q̂_{k0}`` to ``q_obs`` (:meth:`_continuation` warm-started by
+        the kept plan, an extremal from ``q̂_{k0}``: smaller steps along the same family of
+        extremals), and :meth:`plan` from ``q_obs`` at ``t_{k0}`` (its two starts and the
+        continuation from ``g``'s minimiser, ``P_φ`` taken deterministic). Of those that
+        converge the lowest ``Ĵ`` wins; where neither converges the plan is kept. On a model
+        refitted to be accurate along ``CartPoleSwingUp-cont``'s swing, v0.9 took
+        :meth:`plan`'s alone, the hanging extremal (``Ĵ`` ≈ 20 against the swing-up's
+        0.03), and lost 9 of 12 swing-ups (``docs/neural_pmp_generality.md``, session 19).
+        On MountainCarLong-cont the extremal of the learned ``h`` leaves the true path
+        within tens of intervals (session 15), which the linear feedback alone does not
+        correct.
         """
         n, b, s = self.n, q_obs.shape[0], self.sweep_substeps
         steps = self.num_steps - k0
         out = rows.clone()
-        plan = out.reshape(b, self.num_steps, 2 * n + n * n)
-        q_hat, p_hat = plan[:, k0:, :n], plan[:, k0:, n : 2 * n]
-        gain = plan[:, k0:, 2 * n :].reshape(b, steps, n, n)
+        plan = out.reshape(b, self.num_steps, self._node_width)
+        q_hat, p_hat, gain = self._unpack(plan[:, k0:])
         fade = torch.linspace(1.0, 1.0 / steps, steps, dtype=q_obs.dtype)[None, :, None]
         shift = (q_obs - q_hat[:, 0])[:, None] * fade
         nodes_q = torch.cat([q_hat + shift, q_hat[:, -1:]], 1)  # [B, steps + 1, n]
@@ -323,29 +350,38 @@ class SweepFeedback(_Controller):
 
         def fine(x):  # [B, steps+1, n] -> [B, steps*s+1, n], linear between the nodes
             inner = x[:, :-1, None] + frac * (x[:, 1:, None] - x[:, :-1, None])
-            return torch.cat([inner.reshape(b, steps * s, n), x[:, -1:]], 1)
+            return torch.cat([inner.reshape(x.shape[0], steps * s, n), x[:, -1:]], 1)
 
         times = self._times()[k0 * s :]
+        tau = times[1:] - times[:-1]
         h = self.policy.acting_hamiltonian
         ex = solve_extremal(
             h, self.terminal_cost, q_obs, times, fine(nodes_q), fine(nodes_p),
             max_iter=self.sweep_iterations,
         )  # fmt: skip
         idx = torch.arange(steps) * s
-        new = torch.cat([ex.q[:, idx], ex.p[:, idx], ex.gain[:, idx].reshape(b, steps, n * n)], -1)
+        new = self._pack(ex.q[:, idx], ex.p[:, idx], ex.gain[:, idx])
         ok = ex.converged & torch.isfinite(new).all(-1).all(-1)
         if not bool(ok.all()):
-            rows_cold = torch.nonzero(~ok)[:, 0]
-            q_c, p_c, g_c, j_c = self.plan(q_obs[rows_cold], k0, True)
-            cold = torch.cat([q_c, p_c, g_c.reshape(rows_cold.numel(), steps, n * n)], -1)
-            new[rows_cold], ok[rows_cold] = cold, torch.isfinite(j_c)
+            cold = torch.nonzero(~ok)[:, 0]
+            q_c, p_c, g_c, j_c = self.plan(q_obs[cold], k0, True)
+            new[cold] = self._pack(q_c, p_c, g_c)
+            ok[cold] = torch.isfinite(j_c)
+            if self.continuation_steps > 0:
+                kept = [fine(torch.cat([x[cold], x[cold, -1:]], 1)) for x in (q_hat, p_hat)]
+                ex = self._continuation(h, q_obs[cold], times, q_hat[cold, 0], kept)
+                j_cont = self._predicted_cost(h, ex, tau)
+                take = ex.converged & torch.isfinite(j_cont) & ~(j_c <= j_cont)
+                cont = self._pack(ex.q[:, idx], ex.p[:, idx], ex.gain[:, idx])
+                new[cold] = torch.where(take[:, None, None], cont, new[cold])
+                ok[cold] |= take
         plan[ok, k0:] = new[ok]
         return out
 
     def act(self, rows: torch.Tensor, k: torch.Tensor, q_obs: torch.Tensor):
         """``(u [B, m], rows)``: the plan is kept, or solved again (:meth:`replan`) for the
         rows whose ``k`` is a positive multiple of ``replan_interval``."""
-        n, b = self.n, q_obs.shape[0]
+        b = q_obs.shape[0]
         if self.replan_interval > 0:
             due = (k > 0) & (k % self.replan_interval == 0)
             if bool(due.any()):
@@ -353,9 +389,8 @@ class SweepFeedback(_Controller):
             for kk in torch.unique(k[due]).tolist():
                 sel = due & (k == kk)
                 rows[sel] = self.replan(rows[sel], int(kk), q_obs[sel])
-        plan = rows.reshape(b, self.num_steps, 2 * n + n * n)
-        now = plan[torch.arange(b), k]
-        q_k, p_k, s_k = now[:, :n], now[:, n : 2 * n], now[:, 2 * n :].reshape(b, n, n)
+        plan = rows.reshape(b, self.num_steps, self._node_width)
+        q_k, p_k, s_k = (x[:, 0] for x in self._unpack(plan[torch.arange(b), k][:, None]))
         p_fb = p_k + (s_k @ (q_obs - q_k)[..., None])[..., 0]
         u, _, _ = self._interval(q_obs, p_fb, k)
         return u, rows

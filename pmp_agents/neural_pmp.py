@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import io
 import math
 import pathlib
@@ -67,6 +68,11 @@ class _declared_state_cost:  # noqa: N801 (used like a function)
         r = torch.as_tensor(self.problem.control_weights, dtype=q.dtype, device=q.device)
         l_c = self.problem.running_cost(q, c.expand(q.shape[0], self.problem.control_dim))
         return l_c - (r * c * c).sum()
+
+
+def _is_acting(name: str) -> bool:
+    """Whether a config field only changes how a trained model acts."""
+    return name == "control_mode" or name.startswith("act_")
 
 
 class NeuralPMP(BaseAlgorithm):
@@ -793,16 +799,35 @@ class NeuralPMP(BaseAlgorithm):
     ) -> SelfNeuralPMP:
         """Load a model saved with :meth:`save` (SB3 zip); ``env`` is optional for predict.
 
+        ``kwargs`` that name acting settings (``control_mode`` and the ``act_*`` fields of
+        :class:`~pmp_agents.config.NeuralPMPConfig`) replace the saved ones, e.g.
+        ``NeuralPMP.load(path, act_replan_interval=0)``; other keywords are set as
+        attributes, as SB3 does.
+
         :raises ValueError: for a file that is not a NeuralPMP zip (corrupted, saved by
-            another algorithm or by pmp-agents 0.1), or an env with another problem or
-            ``(T, dt)``.
+            another algorithm or by pmp-agents 0.1), an env with another problem or
+            ``(T, dt)``, or a training setting among ``kwargs`` (fixed when the model is
+            built: it would not reach the saved train states, scales or optimisers).
         """
         if isinstance(env, str):
             env = gym.make(env)
         saved = validate_zip(path).get("problem_spec")
         if env is not None and isinstance(saved, dict):
             check_compatible(saved, problem_spec(problem_of_env(env, "NeuralPMP")))
-        return super().load(
+        fields = {f.name for f in dataclasses.fields(NeuralPMPConfig)}
+        acting = {k: kwargs.pop(k) for k in list(kwargs) if k in fields and _is_acting(k)}
+        training = sorted(set(kwargs) & fields)
+        if training:
+            raise ValueError(
+                f"NeuralPMP.load changes only the acting settings (control_mode, act_*); "
+                f"received the training setting(s) {training}. They are fixed when the model "
+                "is built: to train with them, construct NeuralPMP(env, ...) with them."
+            )
+        model = super().load(
             path, env=env, device=device, custom_objects=custom_objects,
             print_system_info=print_system_info, force_reset=force_reset, **kwargs,
         )  # fmt: skip
+        if acting:
+            model.config = model.config.replace(**acting)
+            model._build_controller()
+        return model

@@ -160,6 +160,21 @@ def test_save_load_predict_identical_and_continue(model, tmp_path):
     assert cont._iterations["forward"] > model._iterations["forward"]
 
 
+def test_load_replaces_acting_settings_and_refuses_training_ones(model, tmp_path):
+    """SB3's ``load(path, **kwargs)``: acting settings reach the config and the controller
+    (session 18's ``load(..., act_replan_interval=0)`` had silently kept re-planning);
+    a training setting raises and names itself."""
+    path = tmp_path / "acting.zip"
+    model.save(path)
+    loaded = NeuralPMP.load(path, act_replan_interval=3)
+    assert loaded.config.act_replan_interval == 3 and loaded._controller.replan_interval == 3
+    assert NeuralPMP.load(path, control_mode="open_loop")._controller.width == 4
+    with pytest.raises(ValueError, match=r"forward_iterations.*construct NeuralPMP"):
+        NeuralPMP.load(path, forward_iterations=5)
+    with pytest.raises(ValueError, match="act_replan_interval"):
+        NeuralPMP.load(path, act_replan_interval=-1)
+
+
 @pytest.mark.parametrize("version", [1, 2])
 def test_load_of_an_older_format_fails_with_a_clear_message(model, tmp_path, version):
     """Zips of format 1 (pmp-agents 0.1: true-f_u acting, other nets) and format 2 (no
@@ -433,6 +448,52 @@ def test_replanning_from_an_observed_state_off_the_plan(model):
         err = (new[:, k0, n : 2 * n] - linear).abs().max().item()
         assert err < 50 * eps**2 + 1e-9, (eps, err)  # second order in δ
         assert not torch.allclose(new[:, k0 + 1 :], plan[:, k0 + 1 :])
+
+
+def _warm_solve_fails(monkeypatch):
+    """Make the next call of the controllers' ``solve_extremal`` (the re-planning's warm
+    re-solve) report no convergence; later calls are left as they are."""
+    from pmp_agents import controllers
+
+    real, calls = controllers.solve_extremal, []
+
+    def solve(*args, **kwargs):
+        ex = real(*args, **kwargs)
+        if not calls:
+            ex.converged = torch.zeros_like(ex.converged)
+        calls.append(1)
+        return ex
+
+    monkeypatch.setattr(controllers, "solve_extremal", solve)
+
+
+def test_replanning_continues_the_kept_plan_where_its_warm_solve_fails(model, monkeypatch):
+    """Where the warm re-solve fails, the continuation from the kept plan reaches the
+    same extremal from the observed state (the one the warm solve finds when it works),
+    and wins over a cold plan of higher ``Ĵ`` (a swing-up is not traded for the hanging
+    extremal; docs, session 19); a cold plan of lower ``Ĵ`` wins over it."""
+    ctrl = model._controller
+    n, k0 = 2, 7
+    q0 = model.problem.sample_initial_states(4, "test", np.random.default_rng(5)).double()
+    rows = ctrl.start(q0, 0, True)
+    q_obs = rows.reshape(4, 20, -1)[:, k0, :n] + 0.05
+    warm = ctrl.replan(rows, k0, q_obs).reshape(4, 20, -1)
+    plan = type(ctrl).plan
+    for cold_j, continued in ((1e6, True), (-1e6, False)):
+
+        def cold(self, q, k=0, deterministic=True, cold_j=cold_j):  # marked by q̂ + 1
+            q_hat, p_hat, gain, j = plan(self, q, k, deterministic)
+            return q_hat + 1.0, p_hat, gain, torch.full_like(j, cold_j)
+
+        monkeypatch.setattr(type(ctrl), "plan", cold)
+        _warm_solve_fails(monkeypatch)
+        new = ctrl.replan(rows, k0, q_obs).reshape(4, 20, -1)  # the cold plan: k0 > 0
+        monkeypatch.undo()
+        assert torch.equal(new[:, :k0], rows.reshape(4, 20, -1)[:, :k0])
+        if continued:
+            torch.testing.assert_close(new, warm, rtol=1e-6, atol=1e-6)
+        else:
+            torch.testing.assert_close(new[:, k0:, :n], warm[:, k0:, :n] + 1.0)
 
 
 def test_predict_replans_at_the_interval(model, tmp_path):
