@@ -202,6 +202,8 @@ class SweepFeedback(_Controller):
         quadrotor (session 10) a fixed schedule of 8 failed at ``λ = 7/8`` and ended at a
         stalled iterate whose gains reached 910; halving converges.
         """
+        if path is not None and origin is None:
+            raise ValueError("_continuation: a warm-start path needs the origin it starts from.")
         goal = newton_minimiser(self.terminal_cost, q0) if origin is None else origin
         fade = torch.linspace(1.0, 0.0, times.numel(), dtype=q0.dtype)[None, :, None]
         b, k_steps = q0.shape[0], self.continuation_steps
@@ -371,8 +373,9 @@ class SweepFeedback(_Controller):
                 kept = [fine(torch.cat([x[cold], x[cold, -1:]], 1)) for x in (q_hat, p_hat)]
                 ex = self._continuation(h, q_obs[cold], times, q_hat[cold, 0], kept)
                 j_cont = self._predicted_cost(h, ex, tau)
-                take = ex.converged & torch.isfinite(j_cont) & ~(j_c <= j_cont)
                 cont = self._pack(ex.q[:, idx], ex.p[:, idx], ex.gain[:, idx])
+                take = ex.converged & torch.isfinite(j_cont) & ~(j_c <= j_cont)
+                take &= torch.isfinite(cont).all(-1).all(-1)
                 new[cold] = torch.where(take[:, None, None], cont, new[cold])
                 ok[cold] |= take
         plan[ok, k0:] = new[ok]

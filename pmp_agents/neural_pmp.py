@@ -71,7 +71,9 @@ class _declared_state_cost:  # noqa: N801 (used like a function)
 
 
 def _is_acting(name: str) -> bool:
-    """Whether a config field only changes how a trained model acts."""
+    """Whether a config field is an acting setting (the controller's). Phase-1 validation
+    (``keep_best``) and ``plan_queries`` act with the controller too, so a later ``learn``
+    trains with it."""
     return name == "control_mode" or name.startswith("act_")
 
 
@@ -816,7 +818,7 @@ class NeuralPMP(BaseAlgorithm):
             check_compatible(saved, problem_spec(problem_of_env(env, "NeuralPMP")))
         fields = {f.name for f in dataclasses.fields(NeuralPMPConfig)}
         acting = {k: kwargs.pop(k) for k in list(kwargs) if k in fields and _is_acting(k)}
-        training = sorted(set(kwargs) & fields)
+        training = sorted(set(kwargs) & (fields | {"config", "preset"}))
         if training:
             raise ValueError(
                 f"NeuralPMP.load changes only the acting settings (control_mode, act_*); "

@@ -173,6 +173,8 @@ def test_load_replaces_acting_settings_and_refuses_training_ones(model, tmp_path
         NeuralPMP.load(path, forward_iterations=5)
     with pytest.raises(ValueError, match="act_replan_interval"):
         NeuralPMP.load(path, act_replan_interval=-1)
+    with pytest.raises(ValueError, match="config"):
+        NeuralPMP.load(path, config=model.config)
 
 
 @pytest.mark.parametrize("version", [1, 2])
@@ -478,7 +480,12 @@ def test_replanning_continues_the_kept_plan_where_its_warm_solve_fails(model, mo
     rows = ctrl.start(q0, 0, True)
     q_obs = rows.reshape(4, 20, -1)[:, k0, :n] + 0.05
     warm = ctrl.replan(rows, k0, q_obs).reshape(4, 20, -1)
-    plan = type(ctrl).plan
+    plan, continuation, starts = type(ctrl).plan, type(ctrl)._continuation, []
+
+    def spy(self, h, q, times, origin=None, path=None):  # records where it starts from
+        starts.append((origin, path))
+        return continuation(self, h, q, times, origin, path)
+
     for cold_j, continued in ((1e6, True), (-1e6, False)):
 
         def cold(self, q, k=0, deterministic=True, cold_j=cold_j):  # marked by q̂ + 1
@@ -486,10 +493,15 @@ def test_replanning_continues_the_kept_plan_where_its_warm_solve_fails(model, mo
             return q_hat + 1.0, p_hat, gain, torch.full_like(j, cold_j)
 
         monkeypatch.setattr(type(ctrl), "plan", cold)
+        monkeypatch.setattr(type(ctrl), "_continuation", spy)
         _warm_solve_fails(monkeypatch)
         new = ctrl.replan(rows, k0, q_obs).reshape(4, 20, -1)  # the cold plan: k0 > 0
         monkeypatch.undo()
         assert torch.equal(new[:, :k0], rows.reshape(4, 20, -1)[:, :k0])
+        kept = rows.reshape(4, 20, -1)[:, k0:, :n]
+        origin, path = starts.pop()  # the kept plan's node and its path on the sweep's grid
+        assert torch.equal(origin, kept[:, 0]) and torch.equal(path[0][:, 0], kept[:, 0])
+        assert torch.equal(path[0][:, :: ctrl.sweep_substeps][:, :-1], kept)
         if continued:
             torch.testing.assert_close(new, warm, rtol=1e-6, atol=1e-6)
         else:
