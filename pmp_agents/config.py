@@ -17,7 +17,9 @@ __all__ = ["CONTROL_MODES", "PRESETS", "NeuralPMPConfig", "make_config"]
 #: acting rules: the paper's open loop along the learned flow, and ours (the learned
 #: extremal planned by a Newton/Riccati sweep plus neighbouring-extremal feedback); each
 #: with ``u*`` at the left end of the control interval or at its midpoint(s)
-CONTROL_MODES = ("open_loop", "open_loop_midpoint", "sweep_feedback", "sweep_feedback_midpoint")
+CONTROL_MODES = (
+    "open_loop", "open_loop_midpoint", "sweep_feedback", "sweep_feedback_midpoint", "direct_lqr",
+)  # fmt: skip
 _LOSS_TYPES = ("mse", "smooth_l1")
 _STRUCTURES = ("auto", "mlp", "control_affine")
 _ACCESS = ("values", "jacobians")
@@ -26,6 +28,8 @@ _SOLVERS = ("rk4", "odeint", "odeint_adjoint")
 #: (``act_replan_interval=None``); the same 64 as the scale fit's state window
 _LONG_HORIZON = 64
 _LONG_REPLAN = 5
+#: ``final_fit_steps=None`` under ``direct_lqr``: the 10,000 steps of session 20's measurement
+_DIRECT_FINAL_FIT = 10_000
 
 
 @dataclass(frozen=True)
@@ -86,6 +90,11 @@ class NeuralPMPConfig:
         trajectories are where an optimistic model is wrong.
     :param keep_best: keep the phase-1 checkpoint with the lowest true-dynamics J on the
         validation states (their rollouts are counted).
+    :param final_fit_steps: after phase 1 (and ``keep_best``), this many Adam steps of the
+        control-affine ``h_θ``'s dynamics heads on every tuple in its memories
+        (:meth:`~pmp_agents.training.tuples.TupleData.final_fit`; no new evaluation of
+        ``f``; 0: off). None: 10,000 under ``control_mode="direct_lqr"`` (whose plans follow
+        the learned ``f̂`` wherever it leads) and 0 otherwise.
     :param n_validation_states: validation states (test distribution, the learner's own
         seed). None (default): ``min(32, max(8, 2048 // N))`` at ``N`` control steps, so
         that one validation rolls out at most about 2,048 state-steps (32 states up to
@@ -117,6 +126,9 @@ class NeuralPMPConfig:
         observed state every this many control intervals, warm-started from the kept plan
         (0: keep the episode start's plan; costs one solve per re-plan in ``predict``).
         None: :meth:`replan_interval`, 0 up to ``N = 64`` control steps and 5 beyond.
+    :param act_direct_iterations: ``direct_lqr``: L-BFGS iterations of the acting plan on
+        the learned model (:mod:`pmp_agents.direct`) at the episode start (the plan queries
+        of phase 1 run 20).
     :param solver: ``"rk4"``, ``"odeint"`` or ``"odeint_adjoint"`` for training flows.
     :param solver_method: torchdiffeq method of the ``odeint`` solvers.
     :param substeps: RK4 steps per control interval of training flows.
@@ -147,6 +159,7 @@ class NeuralPMPConfig:
     local_dynamics_fit: float = 1000.0
     plan_queries: int = 32
     keep_best: bool = True
+    final_fit_steps: int | None = None
     n_validation_states: int | None = None
     eval_interval: int = 100
     forward_iterations: int = 400
@@ -160,6 +173,7 @@ class NeuralPMPConfig:
     act_control_nodes: int = 2
     act_continuation_steps: int = 8
     act_replan_interval: int | None = None
+    act_direct_iterations: int = 200
     solver: str = "rk4"
     solver_method: str | None = None
     substeps: int = 1
@@ -192,6 +206,13 @@ class NeuralPMPConfig:
             return self.act_replan_interval
         return 0 if int(num_steps) <= _LONG_HORIZON else _LONG_REPLAN
 
+    def final_fit(self) -> int:
+        """Steps of the fit after phase 1: ``final_fit_steps``, or for None
+        ``_DIRECT_FINAL_FIT`` under ``direct_lqr`` and 0 otherwise."""
+        if self.final_fit_steps is not None:
+            return self.final_fit_steps
+        return _DIRECT_FINAL_FIT if self.control_mode == "direct_lqr" else 0
+
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
@@ -220,7 +241,7 @@ class NeuralPMPConfig:
         positive = (
             "n_train_states", "batch_size", "hamiltonian_batch_size", "gradient_steps",
             "buffer_size", "search_interval", "eval_interval",
-            "substeps", "act_sweep_iterations", "act_control_nodes",
+            "substeps", "act_sweep_iterations", "act_control_nodes", "act_direct_iterations",
         )  # fmt: skip
         non_negative = (
             "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",
@@ -232,6 +253,13 @@ class NeuralPMPConfig:
                 value = getattr(self, name)
                 if isinstance(value, bool) or not isinstance(value, int) or value < low:
                     raise ValueError(f"{name} must be an integer >= {low}; received {value!r}.")
+        steps = self.final_fit_steps
+        if steps is not None and (
+            isinstance(steps, bool) or not isinstance(steps, int) or steps < 0
+        ):
+            raise ValueError(
+                f"final_fit_steps must be an integer >= 0 or None; received {steps!r}."
+            )
         k_re = self.act_replan_interval
         if k_re is not None and (isinstance(k_re, bool) or not isinstance(k_re, int) or k_re < 0):
             raise ValueError(

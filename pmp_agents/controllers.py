@@ -9,6 +9,10 @@ SB3's recurrent ``state``.
   state; state rows ``(k, then q̂_j, p̂_j, S_j for every j < N)``. With
   ``replan_interval = K > 0`` it solves again from the observed state every ``K`` intervals
   (warm-started from the kept plan) and acts on the new plan from there.
+* :class:`DirectLQR` (ours): at the episode start minimise the model's cost over the
+  controls (L-BFGS on the learned ``f̂``, :mod:`pmp_agents.direct`) and act with the
+  time-varying LQR around that plan, ``u = û_k − K_k (q − x̂_k)``; state rows ``(k, then
+  x̂_j, û_j, K_j for every j < N)``. Needs the control-affine ``h_θ``.
 
 Both take ``u*`` at the left end of the interval or (``midpoint=True``) half an interval
 along the learned flow. Interface: ``width`` (state columns after ``k``),
@@ -27,10 +31,18 @@ from collections.abc import Callable
 
 import torch
 
+from pmp_agents.direct import direct_plan, lqr_gains, model_problem, require_learned_dynamics
 from pmp_agents.flows import hamiltonian_flow
 from pmp_agents.sweep import Extremal, newton_minimiser, solve_extremal
 
-__all__ = ["CONTROLLERS", "OpenLoop", "SweepFeedback", "make_controller", "model_running_cost"]
+__all__ = [
+    "CONTROLLERS",
+    "DirectLQR",
+    "OpenLoop",
+    "SweepFeedback",
+    "make_controller",
+    "model_running_cost",
+]
 
 
 def model_running_cost(h, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
@@ -399,12 +411,66 @@ class SweepFeedback(_Controller):
         return u, rows
 
 
+class DirectLQR:
+    """Direct plan on the learned model and a time-varying LQR around it (``direct_lqr``).
+
+    :param policy: the :class:`~pmp_agents.policies.HamiltonianPolicy` (its acting ``h``
+        must be control-affine: :func:`~pmp_agents.direct.model_problem`).
+    :param problem: the declared problem (costs, box, grid; never its ``f``).
+    :param iterations: L-BFGS iterations of each plan.
+    """
+
+    def __init__(self, policy, problem, iterations: int) -> None:
+        require_learned_dynamics(policy.acting_hamiltonian)
+        self.policy, self.problem, self.iterations = policy, problem, int(iterations)
+        self.n, self.m = problem.state_dim, problem.control_dim
+        self.num_steps = problem.num_steps
+
+    @property
+    def width(self) -> int:
+        return self.num_steps * self._node_width
+
+    @property
+    def _node_width(self) -> int:
+        return self.n + self.m + self.m * self.n
+
+    def plan(self, q0: torch.Tensor, k0: int = 0):
+        """``(x̂ [B, N−k0+1, n], û [B, N−k0, m], K [B, N−k0, m, n], Ĵ [B])`` from ``q0`` at
+        ``t_{k0}``."""
+        learned = model_problem(self.problem, self.policy.acting_hamiltonian, k0)
+        states, controls, cost = direct_plan(learned, q0, self.iterations)
+        return states, controls, lqr_gains(learned, states, controls), cost
+
+    def start(self, q0: torch.Tensor, k0: int, deterministic: bool) -> torch.Tensor:
+        states, controls, gains, _ = self.plan(q0, k0)
+        b = q0.shape[0]
+        nodes = torch.zeros(b, self.num_steps, self._node_width, dtype=torch.float64)
+        nodes[:, k0:] = torch.cat(
+            [states[:, :-1], controls, gains.reshape(b, -1, self.m * self.n)], -1
+        )
+        return nodes.reshape(b, -1)
+
+    def act(self, rows: torch.Tensor, k: torch.Tensor, q_obs: torch.Tensor):
+        """``(u [B, m], rows)``: ``clip(û_k − K_k (q − x̂_k))``; the plan is kept."""
+        b, n, m = q_obs.shape[0], self.n, self.m
+        node = rows.reshape(b, self.num_steps, self._node_width)[torch.arange(b), k]
+        x_k, u_k = node[:, :n], node[:, n : n + m]
+        gain = node[:, n + m :].reshape(b, m, n)
+        u = u_k - (gain @ (q_obs - x_k)[..., None])[..., 0]
+        return self.problem.clip_control(u), rows
+
+
 #: control-mode family -> controller class
-CONTROLLERS = {"open_loop": OpenLoop, "sweep_feedback": SweepFeedback}
+CONTROLLERS = {"open_loop": OpenLoop, "sweep_feedback": SweepFeedback, "direct_lqr": DirectLQR}
 
 
-def make_controller(mode: str, policy, grid, terminal_cost, flow_kwargs, cfg, substeps: int):
-    """The controller of a :data:`~pmp_agents.config.CONTROL_MODES` name."""
+def make_controller(
+    mode: str, policy, grid, terminal_cost, flow_kwargs, cfg, substeps: int, problem=None
+):
+    """The controller of a :data:`~pmp_agents.config.CONTROL_MODES` name (``direct_lqr``
+    needs the declared ``problem``)."""
+    if mode == "direct_lqr":
+        return DirectLQR(policy, problem, cfg.act_direct_iterations)
     midpoint = mode.endswith("_midpoint")
     family = mode[: -len("_midpoint")] if midpoint else mode
     if family == "sweep_feedback":

@@ -36,6 +36,7 @@ from pmp_agents._sb3_common import (
 )
 from pmp_agents.config import CONTROL_MODES, PRESETS, NeuralPMPConfig, make_config
 from pmp_agents.controllers import make_controller
+from pmp_agents.direct import direct_plan, model_problem
 from pmp_agents.envs import ENV_IDS, ControlProblem, resolve_problem
 from pmp_agents.envs.access import AccessCounts, SystemAccess
 from pmp_agents.evaluation import closed_loop_policy
@@ -68,6 +69,12 @@ class _declared_state_cost:  # noqa: N801 (used like a function)
         r = torch.as_tensor(self.problem.control_weights, dtype=q.dtype, device=q.device)
         l_c = self.problem.running_cost(q, c.expand(q.shape[0], self.problem.control_dim))
         return l_c - (r * c * c).sum()
+
+
+#: L-BFGS iterations of the direct plans that the plan queries follow under ``direct_lqr``
+#: (fewer than the acting plan's: 20 gave data along the swing on ``CartPoleSwingUp-cont``,
+#: ``docs/neural_pmp_generality.md``, session 20)
+_QUERY_ITERATIONS = 20
 
 
 def _is_acting(name: str) -> bool:
@@ -254,9 +261,13 @@ class NeuralPMP(BaseAlgorithm):
 
     @control_mode.setter
     def control_mode(self, value: str) -> None:
-        self.config = self.config.replace(control_mode=value)
+        old, self.config = self.config, self.config.replace(control_mode=value)
         if getattr(self, "policy", None) is not None:
-            self._build_controller()
+            try:
+                self._build_controller()
+            except Exception:  # e.g. direct_lqr on the MLP h: keep the model as it was
+                self.config = old
+                raise
 
     @property
     def completed_phases(self) -> tuple[str, ...]:
@@ -397,6 +408,7 @@ class NeuralPMP(BaseAlgorithm):
             self._flow_kwargs(),
             self.config,
             int(getattr(self._problem, "substeps", 1) or 1),
+            problem=self._problem,
         )
 
     def set_env(self, env: Any, force_reset: bool = True) -> None:
@@ -512,9 +524,24 @@ class NeuralPMP(BaseAlgorithm):
         return self._forward
 
     def _plan_nodes(self, q0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(q̂, p̂) [B, N, n]``: the acting sweep's planned extremals from ``q0``."""
+        """``(q̂ [B, N, n], û [B, N, m])``: the acting plans from ``q0`` (where the plan
+        queries evaluate ``f``): the direct plans under ``direct_lqr``, else the acting
+        sweep's extremals with the acting net's minimiser along them."""
+        q0 = torch.as_tensor(q0, dtype=torch.float64)
+        if self.config.control_mode == "direct_lqr":
+            learned = model_problem(self._problem, self.policy.acting_hamiltonian)
+            states, controls, _ = direct_plan(learned, q0, _QUERY_ITERATIONS)
+            return states[:, :-1], controls
         q_hat, p_hat, _, _ = self.plan_extremal(q0)
-        return q_hat, p_hat
+        h = self.policy.acting_hamiltonian
+        flat_q, flat_p = q_hat.reshape(-1, q_hat.shape[-1]), p_hat.reshape(-1, p_hat.shape[-1])
+        with torch.no_grad():
+            ok = torch.isfinite(flat_q).all(-1) & torch.isfinite(flat_p).all(-1)
+            u = torch.full((flat_q.shape[0], self._problem.control_dim), float("nan"))
+            u = u.to(flat_q.dtype)
+            if bool(ok.any()):
+                u[ok] = self.policy.control(flat_q[ok], flat_p[ok], h).to(u.dtype)
+        return q_hat, u.reshape(*q_hat.shape[:-1], -1)
 
     def _learn(self, total_timesteps, callback, log_interval, tb_log_name, reset, bar, phase):
         if phase not in _PHASES:
@@ -616,6 +643,9 @@ class NeuralPMP(BaseAlgorithm):
         if cfg.keep_best and self._best is not None:
             pol.load_state_dict(self._best["state"])
         self._best = None
+        if done > 0 and cfg.final_fit() > 0 and trainer.data.structured:
+            loss = trainer.data.final_fit(pol.hamiltonian, cfg.final_fit())
+            self.logger.record("train/loss_final_fit", loss)
         if done > 0 and "forward" not in self._completed:
             self._completed.append("forward")
         pol.use_decoder_hamiltonian = "backward" in self._completed
@@ -712,7 +742,8 @@ class NeuralPMP(BaseAlgorithm):
         :param state: the rows returned by the previous call; None starts an episode
             (k = 0). Rows ``(k, then the controller's plan)``: ``open_loop``
             ``[n_envs, 1 + 2n]`` ``(k, q̂, p̂)``; ``sweep_feedback``
-            ``[n_envs, 1 + N (2n + n²)]`` ``(k, q̂_j, p̂_j, S_j for j < N)``.
+            ``[n_envs, 1 + N (2n + n²)]`` ``(k, q̂_j, p̂_j, S_j for j < N)``; ``direct_lqr``
+            ``[n_envs, 1 + N (n + m + mn)]`` ``(k, x̂_j, û_j, K_j for j < N)``.
         :param episode_start: ``[n_envs]`` bool; True resets that row to k = 0.
         :param deterministic: False after phase 2 samples the VAE latent for the initial
             costate; before phase 2 it changes nothing.

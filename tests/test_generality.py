@@ -211,7 +211,7 @@ def test_one_round_of_plan_queries_keeps_the_local_samples_at_long_horizons():
     data = TupleData(model.config, model.policy, model._access)
     data.push_local(model._pool[:32])  # 64 rows: a random control and the box centre each
     q = model._pool[:32, None, :].expand(-1, 200, -1).contiguous()
-    assert data.push_plan(q, torch.zeros_like(q)) == 6400
+    assert data.push_plan(q, torch.zeros(32, 200, 1, dtype=q.dtype)) == 6400
     anchor = data.local.column("anchor")[:, 0]
     assert int((anchor > -0.5).sum()) == 64 and int((anchor < -0.5).sum()) == 6400
 

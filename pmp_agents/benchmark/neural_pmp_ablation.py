@@ -55,7 +55,11 @@ def run_row(env_id: str, kwargs: dict, q0: torch.Tensor, seed: int) -> dict:
     default = model.control_mode
     costs = {}
     for mode in CONTROL_MODES:
-        model.control_mode = mode
+        try:
+            model.control_mode = mode
+        except TypeError:  # direct_lqr needs the control-affine h (the paper's MLP has none)
+            costs[mode] = float("nan")
+            continue
         costs[mode] = float(rollout_model(model, model.problem, q0).total_cost.mean())
     model.control_mode = default
     q_hat, _ = model.learned_flow(q0)
@@ -87,6 +91,9 @@ def markdown(results: dict) -> str:
             cells = [f"{name} ({runs[0]['access']})"]
             for m in CONTROL_MODES:
                 js = [r["J"][m] for r in runs]
+                if not np.all(np.isfinite(js)):
+                    cells.append("—")
+                    continue
                 mark = "**" if m == runs[0]["default_mode"] else ""
                 cells.append(
                     f"{mark}{np.mean(js):.5g}{mark} ({_gap(np.mean(js), oracle)}; worst "

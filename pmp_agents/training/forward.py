@@ -8,7 +8,7 @@ One :meth:`ForwardTrainer.iteration`:
    and the searched costates) and local samples around the train states; their tuples are
    queried from the true system through the counted access layer
    (:class:`~pmp_agents.training.tuples.TupleData`); with ``plan_queries``, at every cost
-   search also the nodes of the acting sweep's planned extremals from train states;
+   search also the nodes of the acting plans from train states;
 3. the ``P_φ`` step: the paper's α1 prior and α2 terminal condition through the flow of the
    frozen ``h_θ`` (or jointly, ``joint=True``), and ours' distillation of the searched table;
 4. ``gradient_steps`` steps of ``h_θ`` on the replay (β1 value matching, dynamics fit, ...).
@@ -42,8 +42,9 @@ class ForwardTrainer:
     :param pool: the fixed train states ``[P, n]``.
     :param record: ``record(key, value)`` for the ``train/`` scalars.
     :param check_finite: ``check_finite(name, tensor)`` raises on nan/inf.
-    :param planner: ``planner(q0 [B, n]) -> (q̂, p̂) [B, N, n]``, the planned extremals of
-        the current model (needed when ``cfg.plan_queries > 0``).
+    :param planner: ``planner(q0 [B, n]) -> (q̂ [B, N, n], û [B, N, m])``, the acting
+        plans of the current model, states and controls (needed when ``cfg.plan_queries >
+        0``).
     """
 
     def __init__(
@@ -195,8 +196,8 @@ class ForwardTrainer:
                 )
             if cfg.plan_queries > 0:
                 pick = torch.randint(0, self.pool.shape[0], (cfg.plan_queries,))
-                q_plan, p_plan = self.planner(self.pool[pick])
-                self.record("train/plan_nodes", float(self.data.push_plan(q_plan, p_plan)))
+                q_plan, u_plan = self.planner(self.pool[pick])
+                self.record("train/plan_nodes", float(self.data.push_plan(q_plan, u_plan)))
         table = self.search.batch(cfg.batch_size) if self.search is not None else None
         clean = None
         if cfg.exploration_noise > 0:

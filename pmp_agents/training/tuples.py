@@ -30,6 +30,9 @@ _PLAN_BOUND = 30.0  # plan nodes are queried out to this many q scales
 _PLAN_ROW = -1.0
 
 
+#: batch and learning rate of :meth:`TupleData.final_fit`
+_FINAL_BATCH = 512
+_FINAL_LR = 1e-3
 _FLOOR = 1e-3  # a spread below this fraction of a row's largest counts as "does not move"
 
 
@@ -156,20 +159,17 @@ class TupleData:
         l_val = self.access.running_cost(qq, uu).detach()
         return self.local.push(q=qq, u=uu, f=f, l=l_val, anchor=anchor)
 
-    def push_plan(self, q: torch.Tensor, p: torch.Tensor) -> int:
-        """Query ``f`` at planned extremal nodes ``q, p [B, K, n]`` with the planned control
-        (the acting net's minimiser) into the local memory (1 evaluation per node); nodes
-        that are non-finite or beyond ``_PLAN_BOUND`` q scales are skipped. Return the number
-        stored."""
-        q, p = q.detach().reshape(-1, q.shape[-1]), p.detach().reshape(-1, p.shape[-1])
+    def push_plan(self, q: torch.Tensor, u: torch.Tensor) -> int:
+        """Query ``f`` at planned nodes ``q [B, K, n]`` with their planned controls
+        ``u [B, K, m]`` into the local memory (1 evaluation per node); nodes that are
+        non-finite or beyond ``_PLAN_BOUND`` q scales are skipped. Return the number stored."""
+        q, u = q.detach().reshape(-1, q.shape[-1]), u.detach().reshape(-1, u.shape[-1])
         h = self.policy.hamiltonian
-        ok = torch.isfinite(q).all(-1) & torch.isfinite(p).all(-1)
+        ok = torch.isfinite(q).all(-1) & torch.isfinite(u).all(-1)
         ok &= (((q - h.q_shift) / h.q_scale).abs() < _PLAN_BOUND).all(-1)
-        q, p = q[ok], p[ok]
+        q, u = q[ok], u[ok].to(q.dtype)
         if q.shape[0] == 0:
             return 0
-        with torch.no_grad():
-            u = self.policy.control(q, p, self.policy.acting_hamiltonian)
         f = self.access.dynamics(q, u)
         l_val = self.access.running_cost(q, u).detach()
         anchor = torch.full((q.shape[0],), _PLAN_ROW, dtype=q.dtype)
@@ -200,6 +200,37 @@ class TupleData:
             return loss
         l_hat = l0 + (net.control_weights * b["u"] * b["u"]).sum(-1)
         return loss + regression_loss(l_hat / s_l, b["l"][:, 0] / s_l, kind)
+
+    def final_fit(self, net, steps: int, batch_size: int = _FINAL_BATCH) -> float:
+        """Fit the dynamics heads of the structured ``net`` to convergence on every tuple in
+        the two memories (replay and local, pooled): ``steps`` Adam steps (learning rate
+        ``_FINAL_LR``, a fresh optimiser) on :meth:`_tuple_fit`, each component of ``f``
+        normalised by its spread over the pooled rows. Uses no new evaluation of ``f``.
+
+        Why: in phase 1 the fit takes ``gradient_steps`` steps per iteration while the data
+        moves; on ``CartPoleSwingUp-cont`` its pole-acceleration error on its own tuples
+        stayed at median 1.4 (about 13 % of that row's RMS), and 10,000 more steps on the
+        same memories took it to 0.03 (``docs/neural_pmp_generality.md``, session 20).
+
+        :return: the last batch's loss.
+        """
+        cols = ("q", "u", "f", "l")
+        parts = [m for m in (self.memory, self.local) if len(m) > 0]
+        if not parts or steps <= 0:
+            return float("nan")
+        pool = {c: torch.cat([m.column(c) for m in parts]) for c in cols}
+        s_f = _spread(pool["f"])
+        s_l = _spread(pool["l"])[0].clamp_min(1e-8)
+        rows = pool["q"].shape[0]
+        opt = torch.optim.Adam(net.parameters(), lr=_FINAL_LR)
+        loss = torch.full((), float("nan"))
+        for _ in range(int(steps)):
+            idx = torch.randint(0, rows, (min(batch_size, rows),))
+            loss = self._tuple_fit(net, {c: v[idx] for c, v in pool.items()}, s_f, s_l)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return float(loss.detach())
 
     def local_fit(self, net) -> torch.Tensor:
         """Tuple fit on the local memory, each component of ``f`` normalised by its spread.

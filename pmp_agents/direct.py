@@ -1,0 +1,148 @@
+"""Direct planning on the learned model and a time-varying LQR around the plan (ours).
+
+The acting rule ``control_mode="direct_lqr"`` (:class:`~pmp_agents.controllers.DirectLQR`)
+and the plan queries of phase 1 under it use three pieces:
+
+* :func:`model_problem`: the user's problem with its dynamics replaced by the learned
+  ``f̂(q, u) = a(q) + B(q) u`` of the control-affine ``h_θ``. The costs ``l``, ``g``, the
+  control box and the grid are the declared ones (free under SPEC §8); the true ``f`` is
+  never called.
+* :func:`direct_plan`: L-BFGS over the piecewise-constant controls of that problem from
+  ``u = 0`` (the oracle's solver, :func:`pmp_agents.baselines.oracle.solve_oracle`, run on
+  the model): the plan ``(x̂_k, û_k)`` and its predicted cost ``Ĵ``.
+* :func:`lqr_gains`: the time-varying LQR of the model's discrete linearisation around the
+  plan, with the Hessians of the model's interval cost and of ``g`` (projected onto the
+  positive semi-definite cone): gains ``K_k`` so that ``u = û_k − K_k (q − x̂_k)``.
+
+Why (``docs/neural_pmp_generality.md``, session 20): on ``CartPoleSwingUp-cont`` the
+Newton sweep of the learned ``h`` stays on the hanging extremal from every start the
+defaults give it, while L-BFGS on the controls of the same model leaves the hanging basin.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+
+from pmp_agents.envs import ControlProblem
+
+__all__ = ["direct_plan", "lqr_gains", "model_problem", "require_learned_dynamics"]
+
+
+def require_learned_dynamics(hamiltonian) -> None:
+    """Raise a TypeError unless ``hamiltonian`` defines ``f̂(q, u)`` (has ``parts``)."""
+    if not hasattr(hamiltonian, "parts"):
+        raise TypeError(
+            "direct planning needs the learned dynamics a(q) + B(q)u of the control-affine "
+            f"Hamiltonian; received a {type(hamiltonian).__name__}, which defines no f̂(q, u). "
+            "To fix, use hamiltonian_structure='control_affine' (the 'ours' default where the "
+            "problem declares control_weights) or another control_mode."
+        )
+
+
+def model_problem(problem: ControlProblem, hamiltonian, k0: int = 0) -> ControlProblem:
+    """A copy of ``problem`` whose ``f`` is the learned ``a(q) + B(q) u`` of ``hamiltonian``
+    (a :class:`~pmp_agents.nets.ControlAffineHamiltonianNet`) on the grid from ``t_{k0}``.
+
+    :param problem: the declared problem (its costs, box, integrator and grid are kept).
+    :param hamiltonian: the control-affine net; its ``parts(q)`` give ``a``, ``B``.
+    :param k0: the first control interval of the copy (its grid is ``t_{k0} .. t_N``,
+        shifted to start at 0).
+    :raises TypeError: for a net without ``parts`` (the paper's MLP ``h_θ`` defines no
+        ``f̂(q, u)`` away from its own minimiser).
+    """
+    require_learned_dynamics(hamiltonian)
+    grid = np.asarray(problem.time_grid, dtype=np.float64)
+    if not 0 <= int(k0) < grid.size - 1:
+        raise ValueError(f"k0 must be in 0..{grid.size - 2}; received {k0}.")
+    tail = grid[int(k0) :] - grid[int(k0)]
+    dtype = next(hamiltonian.parameters()).dtype
+
+    def dynamics(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        a, b, _ = hamiltonian.parts(q.to(dtype))
+        return (a + torch.einsum("bnm,bm->bn", b, u.to(dtype))).to(q.dtype)
+
+    def dynamics_jacobian_u(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return hamiltonian.parts(q.to(dtype))[1].to(q.dtype)
+
+    base = type(problem)
+    attrs = {
+        "dynamics": dynamics,
+        "dynamics_jacobian_u": dynamics_jacobian_u,  # not the problem's analytic f_u
+        "time_grid": property(lambda self: tail),
+    }
+    learned = copy.copy(problem)
+    learned.__class__ = type(f"Learned{base.__name__}", (base,), attrs)
+    return learned
+
+
+def direct_plan(
+    learned: ControlProblem, q0: torch.Tensor, iterations: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Minimise the model's cost over the controls from ``u = 0`` (box centre).
+
+    :param learned: a :func:`model_problem`.
+    :param q0: start states ``[B, n]``.
+    :param iterations: L-BFGS iterations.
+    :return: ``(x̂ [B, N+1, n], û [B, N, m], Ĵ [B])`` (float64, no graph; ``N`` the
+        learned problem's steps).
+    """
+    from pmp_agents.baselines.oracle import solve_oracle  # the oracle imports the envs
+
+    res = solve_oracle(learned, q0, restarts=["zero"], max_iters=int(iterations))
+    return res.rollout.states.detach(), res.controls.detach(), res.total_cost.detach()
+
+
+def _psd(m: torch.Tensor) -> torch.Tensor:
+    """The nearest symmetric positive semi-definite matrices of ``m [..., d, d]``."""
+    w, v = torch.linalg.eigh(0.5 * (m + m.transpose(-1, -2)))
+    return (v * w.clamp_min(0.0)[..., None, :]) @ v.transpose(-1, -2)
+
+
+def _jacobian_rows(out: torch.Tensor, x: torch.Tensor, **kw) -> torch.Tensor:
+    """``∂out_i/∂x`` for every column ``i`` of ``out [B, k]``: ``[B, k, d]`` (``x [B, d]``)."""
+    rows = [
+        torch.autograd.grad(out[:, i].sum(), x, retain_graph=True, **kw)[0]
+        for i in range(out.shape[1])
+    ]
+    return torch.stack([torch.zeros_like(x) if r is None else r for r in rows], 1)
+
+
+def lqr_gains(learned: ControlProblem, states: torch.Tensor, controls: torch.Tensor):
+    """Time-varying LQR gains around a plan of the learned problem.
+
+    Stage ``k``: ``δx_{k+1} = A_k δx_k + B_k δu_k`` (the model's interval map linearised),
+    cost ``½[δx; δu]ᵀ H_k [δx; δu]`` with ``H_k`` the Hessian of the interval's running cost
+    and ``P_N`` that of ``g`` at ``x̂_N``, each projected onto the PSD cone; the discrete
+    Riccati recursion with its cross term gives ``K_k [m, n]``.
+
+    :param learned: a :func:`model_problem`.
+    :param states: ``x̂ [B, N+1, n]``; ``controls``: ``û [B, N, m]``.
+    :return: ``K [B, N, m, n]`` (float64).
+    """
+    n, m = learned.state_dim, learned.control_dim
+    b, steps = controls.shape[:2]
+    durations = np.diff(np.asarray(learned.time_grid, dtype=np.float64))
+    eye = 1e-9 * torch.eye(m, dtype=torch.float64)
+    with torch.enable_grad():
+        x_n = states[:, -1].detach().clone().requires_grad_(True)
+        g_x = torch.autograd.grad(learned.terminal_cost(x_n).sum(), x_n, create_graph=True)[0]
+        p_mat = _psd(_jacobian_rows(g_x, x_n, allow_unused=True).detach())
+        gains = torch.zeros(b, steps, m, n, dtype=torch.float64)
+        for k in reversed(range(steps)):
+            z = torch.cat([states[:, k], controls[:, k]], 1).detach().clone()
+            z.requires_grad_(True)
+            x_next, cost = learned.integrate_interval(z[:, :n], z[:, n:], float(durations[k]))
+            jac = _jacobian_rows(x_next, z).detach()
+            c_z = torch.autograd.grad(cost.sum(), z, create_graph=True)[0]
+            hess = _psd(_jacobian_rows(c_z, z, allow_unused=True).detach())
+            a_k, b_k = jac[:, :, :n], jac[:, :, n:]
+            q_k, n_k, r_k = hess[:, :n, :n], hess[:, :n, n:], hess[:, n:, n:] + eye
+            btp = b_k.transpose(1, 2) @ p_mat
+            k_k = torch.linalg.solve(r_k + btp @ b_k, btp @ a_k + n_k.transpose(1, 2))
+            gains[:, k] = k_k
+            p_mat = q_k + a_k.transpose(1, 2) @ p_mat @ (a_k - b_k @ k_k) - n_k @ k_k
+            p_mat = 0.5 * (p_mat + p_mat.transpose(1, 2))
+    return gains

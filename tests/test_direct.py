@@ -1,0 +1,161 @@
+"""The direct plan on the learned model and its time-varying LQR (``control_mode="direct_lqr"``),
+checked against the exact zero-order-hold Riccati solution of ``LQR-n4``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pmp_agents import NeuralPMP
+from pmp_agents.config import NeuralPMPConfig
+from pmp_agents.direct import direct_plan, lqr_gains, model_problem
+from pmp_agents.envs import get_problem
+from pmp_agents.nets import HamiltonianNet
+
+
+class _ExactParts(torch.nn.Module):
+    """A stand-in for the control-affine net whose ``a(q) + B(q) u`` is the true linear ``f``."""
+
+    def __init__(self, problem) -> None:
+        super().__init__()
+        self.problem = problem
+        self.unused = torch.nn.Parameter(torch.zeros(1, dtype=torch.float64))
+
+    def parts(self, q):
+        zero = torch.zeros(q.shape[0], self.problem.control_dim, dtype=q.dtype)
+        a = self.problem.dynamics(q, zero)
+        return a, self.problem.dynamics_jacobian_u(q, zero), torch.zeros(q.shape[0], dtype=q.dtype)
+
+
+@pytest.fixture(scope="module")
+def lqr():
+    problem = get_problem("LQR-n4")
+    q0 = problem.sample_initial_states(4, "test", np.random.default_rng(3))
+    return problem, model_problem(problem, _ExactParts(problem)), q0
+
+
+def test_direct_plan_on_an_exact_model_reaches_the_riccati_optimum(lqr):
+    problem, learned, q0 = lqr
+    states, controls, cost = direct_plan(learned, q0, iterations=300)
+    exact = problem.riccati_optimum(q0)
+    assert states.shape == (4, problem.num_steps + 1, 4) and controls.shape == (
+        4,
+        problem.num_steps,
+        2,
+    )
+    torch.testing.assert_close(cost, exact.cost, rtol=1e-5, atol=0)
+    torch.testing.assert_close(controls, exact.controls, rtol=0, atol=1e-3)
+
+
+def test_lqr_gains_of_an_exact_linear_model_are_the_riccati_gains(lqr):
+    """For a linear-quadratic problem the gains do not depend on the plan, and the RK4 map's
+    linearisation and cost Hessians give the zero-order-hold Riccati gains to RK4 accuracy."""
+    problem, learned, q0 = lqr
+    exact = problem.riccati_optimum(q0)
+    gains = lqr_gains(learned, exact.states, exact.controls)
+    assert gains.shape == (4, problem.num_steps, 2, 4)
+    for b in range(4):
+        torch.testing.assert_close(gains[b], exact.gains, rtol=1e-5, atol=1e-6)
+
+
+def test_the_feedback_around_one_plan_is_optimal_from_a_perturbed_start(lqr):
+    """LQ: the optimal control is affine in the state, so ``û − K (q − x̂)`` around the plan
+    of ``q0`` is the optimal feedback from any other start."""
+    problem, learned, q0 = lqr
+    exact = problem.riccati_optimum(q0)
+    gains = lqr_gains(learned, exact.states, exact.controls)
+    q1 = q0 + 0.3 * torch.tensor([1.0, -1.0, 0.5, 0.0], dtype=torch.float64)
+    grid = problem.time_grid
+    q, cost = q1.clone(), torch.zeros(4, dtype=torch.float64)
+    for k in range(problem.num_steps):
+        dx = (q - exact.states[:, k])[..., None]
+        u = exact.controls[:, k] - (gains[:, k] @ dx)[..., 0]
+        q, c = problem.integrate_interval(q, u, float(grid[k + 1] - grid[k]))
+        cost = cost + c
+    cost = cost + problem.terminal_cost(q)
+    torch.testing.assert_close(cost, problem.riccati_optimum(q1).cost, rtol=1e-5, atol=0)
+
+
+def test_model_problem_never_calls_the_true_dynamics_and_keeps_the_declared_costs(monkeypatch):
+    problem = get_problem("Pendulum-cont")
+    calls = []
+    for name in ("dynamics", "dynamics_jacobian_u"):
+        monkeypatch.setattr(type(problem), name, lambda self, q, u: calls.append(1) or q)
+    lqr = get_problem("LQR-n2")
+    learned = model_problem(problem, _ExactParts(lqr), k0=5)
+    q, u = torch.ones(3, 2, dtype=torch.float64), torch.full((3, 1), 0.5, dtype=torch.float64)
+    learned.integrate_interval(q, u, 0.05)
+    torch.testing.assert_close(learned.dynamics_jacobian_u(q, u), lqr.dynamics_jacobian_u(q, u))
+    assert calls == []
+    assert learned.num_steps == problem.num_steps - 5 and learned.time_grid[0] == 0.0
+    torch.testing.assert_close(learned.running_cost(q, u), problem.running_cost(q, u))
+    assert problem.num_steps == 20  # the original is untouched
+
+
+def test_model_problem_refuses_a_net_without_learned_dynamics():
+    problem = get_problem("Pendulum-cont")
+    with pytest.raises(TypeError, match="control_affine"):
+        model_problem(problem, HamiltonianNet(2))
+    with pytest.raises(TypeError, match="defines no"):
+        NeuralPMP("Pendulum-cont", preset="paper", control_mode="direct_lqr")
+    paper = NeuralPMP("Pendulum-cont", preset="paper")
+    with pytest.raises(TypeError, match="defines no"):
+        paper.control_mode = "direct_lqr"
+    assert paper.control_mode == "open_loop"  # unchanged
+    with pytest.raises(ValueError, match="k0 must be in 0..19"):
+        model_problem(problem, _ExactParts(problem), k0=20)
+
+
+def test_direct_lqr_predicts_from_its_plan_and_survives_save_load(tmp_path):
+    model = NeuralPMP(
+        "LQR-n2", seed=0, control_mode="direct_lqr", forward_iterations=3, warmup_iterations=1,
+        backward_iterations=0, act_direct_iterations=10, final_fit_steps=5,
+    )  # fmt: skip
+    model.learn()
+    problem = model._problem
+    n, m, steps = problem.state_dim, problem.control_dim, problem.num_steps
+    obs = problem.sample_initial_states(3, "test", np.random.default_rng(0)).numpy()
+    a1, st = model.predict(obs)
+    assert a1.shape == (3, m) and st.shape == (3, 1 + steps * (n + m + m * n))
+    a2, st2 = model.predict(obs + 0.1, state=st)  # the plan is kept: û_1 − K_1 (q − x̂_1)
+    node = st[:, 1:].reshape(3, steps, n + m + m * n)[:, 1]
+    expected = node[:, n : n + m] - np.einsum(
+        "bmn,bn->bm", node[:, n + m :].reshape(3, m, n), obs + 0.1 - node[:, :n]
+    )
+    np.testing.assert_allclose(a2, np.clip(expected, problem.control_low, problem.control_high),
+                               rtol=1e-6, atol=1e-6)  # fmt: skip
+    np.testing.assert_array_equal(st2[:, 1:], st[:, 1:])
+    model.save(tmp_path / "m.zip")
+    loaded = NeuralPMP.load(tmp_path / "m.zip")
+    b1, _ = loaded.predict(obs)
+    np.testing.assert_allclose(b1, a1, rtol=0, atol=1e-12)
+    sweep = NeuralPMP.load(tmp_path / "m.zip", control_mode="sweep_feedback")
+    assert sweep.predict(obs)[1].shape == (3, 1 + steps * (2 * n + n * n))
+
+
+def test_final_fit_steps_default_to_10000_under_direct_lqr_only():
+    assert NeuralPMPConfig(control_mode="direct_lqr").final_fit() == 10_000
+    assert NeuralPMPConfig().final_fit() == 0
+    assert NeuralPMPConfig(control_mode="direct_lqr", final_fit_steps=0).final_fit() == 0
+    with pytest.raises(ValueError, match="final_fit_steps must be an integer >= 0 or None"):
+        NeuralPMPConfig(final_fit_steps=-1).validate()
+
+
+def test_final_fit_lowers_the_tuple_error_without_new_evaluations():
+    model = NeuralPMP("Pendulum-cont", seed=0, forward_iterations=2, warmup_iterations=1)
+    model.learn(phase="forward")
+    data = model._forward.data
+    net = model.policy.hamiltonian
+    pool = {c: torch.cat([data.memory.column(c), data.local.column(c)]) for c in "qufl"}
+
+    def error():
+        with torch.no_grad():
+            a, b, _ = net.parts(pool["q"])
+            f_hat = a + torch.einsum("bnm,bm->bn", b, pool["u"])
+        return float(((f_hat - pool["f"]) / pool["f"].std(0)).pow(2).mean())
+
+    before, evals = error(), model._counts.total
+    data.final_fit(net, 300)
+    assert error() < 0.5 * before
+    assert model._counts.total == evals
