@@ -16,7 +16,8 @@ __all__ = ["CONTROL_MODES", "PRESETS", "NeuralPMPConfig", "make_config"]
 
 #: acting rules: the paper's open loop along the learned flow, and ours (the learned
 #: extremal planned by a Newton/Riccati sweep plus neighbouring-extremal feedback); each
-#: with ``u*`` at the left end of the control interval or at its midpoint(s)
+#: with ``u*`` at the left end of the control interval or at its midpoint(s); and
+#: ``direct_lqr`` (ours, an option: L-BFGS on the learned ``f̂`` and a time-varying LQR)
 CONTROL_MODES = (
     "open_loop", "open_loop_midpoint", "sweep_feedback", "sweep_feedback_midpoint", "direct_lqr",
 )  # fmt: skip

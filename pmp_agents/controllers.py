@@ -14,8 +14,8 @@ SB3's recurrent ``state``.
   time-varying LQR around that plan, ``u = û_k − K_k (q − x̂_k)``; state rows ``(k, then
   x̂_j, û_j, K_j for every j < N)``. Needs the control-affine ``h_θ``.
 
-Both take ``u*`` at the left end of the interval or (``midpoint=True``) half an interval
-along the learned flow. Interface: ``width`` (state columns after ``k``),
+The first two take ``u*`` at the left end of the interval or (``midpoint=True``) half an
+interval along the learned flow. Interface: ``width`` (state columns after ``k``),
 ``start(q0, k0, deterministic) -> rows [B, width]`` (the plan from ``t_{k0}``) and
 ``act(rows, k, q) -> u [B, m]``. Acting uses the learned model and the declared problem
 only (SPEC §8): never ``f``, ``f_u`` or the true ``u*``. The running cost along a learned
