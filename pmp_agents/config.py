@@ -29,8 +29,9 @@ _SOLVERS = ("rk4", "odeint", "odeint_adjoint")
 #: (``act_replan_interval=None``); the same 64 as the scale fit's state window
 _LONG_HORIZON = 64
 _LONG_REPLAN = 5
-#: ``final_fit_steps=None`` under ``direct_lqr``: the 10,000 steps of session 20's measurement
-_DIRECT_FINAL_FIT = 10_000
+#: ``final_fit_steps=None``: 10,000 steps (session 21: on ``CartPoleSwingUp-cont`` 3,000 gave
+#: J 0.51 and 10,000 J 0.074; on CartPole-cont and Pendulum-cont 10,000 was as good as 3,000)
+_FINAL_FIT = 10_000
 
 
 @dataclass(frozen=True)
@@ -92,10 +93,11 @@ class NeuralPMPConfig:
     :param keep_best: keep the phase-1 checkpoint with the lowest true-dynamics J on the
         validation states (their rollouts are counted).
     :param final_fit_steps: after phase 1 (and ``keep_best``), this many Adam steps of the
-        control-affine ``h_θ``'s dynamics heads on every tuple in its memories
-        (:meth:`~pmp_agents.training.tuples.TupleData.final_fit`; no new evaluation of
-        ``f``; 0: off). None: 10,000 under ``control_mode="direct_lqr"`` (whose plans follow
-        the learned ``f̂`` wherever it leads) and 0 otherwise.
+        control-affine ``h_θ``'s dynamics heads on its local memory, with a cosine-decayed
+        rate (:meth:`~pmp_agents.training.tuples.TupleData.final_fit`; no new evaluation of
+        ``f``; 0: off). With ``keep_best`` the fitted model is validated once more (counted)
+        and kept only if its validation J is lower. None (default since v0.10): 10,000 in
+        every control mode (v0.9: 10,000 under ``direct_lqr``, 0 otherwise).
     :param n_validation_states: validation states (test distribution, the learner's own
         seed). None (default): ``min(32, max(8, 2048 // N))`` at ``N`` control steps, so
         that one validation rolls out at most about 2,048 state-steps (32 states up to
@@ -208,11 +210,11 @@ class NeuralPMPConfig:
         return 0 if int(num_steps) <= _LONG_HORIZON else _LONG_REPLAN
 
     def final_fit(self) -> int:
-        """Steps of the fit after phase 1: ``final_fit_steps``, or for None
-        ``_DIRECT_FINAL_FIT`` under ``direct_lqr`` and 0 otherwise."""
+        """Steps of the fit after phase 1: ``final_fit_steps``, or ``_FINAL_FIT`` for None
+        (every control mode; only the control-affine ``h_θ`` has dynamics heads to fit)."""
         if self.final_fit_steps is not None:
             return self.final_fit_steps
-        return _DIRECT_FINAL_FIT if self.control_mode == "direct_lqr" else 0
+        return _FINAL_FIT
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -316,6 +318,7 @@ PRESETS: dict[str, NeuralPMPConfig] = {
         local_dynamics_fit=0.0,
         plan_queries=0,
         keep_best=False,
+        final_fit_steps=0,
         forward_iterations=600,
         warmup_iterations=0,
         backward_iterations=300,

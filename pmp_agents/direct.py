@@ -32,8 +32,8 @@ __all__ = ["direct_plan", "lqr_gains", "model_problem", "require_learned_dynamic
 
 
 def require_learned_dynamics(hamiltonian) -> None:
-    """Raise a TypeError unless ``hamiltonian`` defines ``f̂(q, u)`` (has ``parts``)."""
-    if not hasattr(hamiltonian, "parts"):
+    """Raise a TypeError unless ``hamiltonian`` defines ``f̂(q, u)`` (``dynamics_parts``)."""
+    if not hasattr(hamiltonian, "dynamics_parts"):
         raise TypeError(
             "direct planning needs the learned dynamics a(q) + B(q)u of the control-affine "
             f"Hamiltonian; received a {type(hamiltonian).__name__}, which defines no f̂(q, u). "
@@ -47,10 +47,10 @@ def model_problem(problem: ControlProblem, hamiltonian, k0: int = 0) -> ControlP
     (a :class:`~pmp_agents.nets.ControlAffineHamiltonianNet`) on the grid from ``t_{k0}``.
 
     :param problem: the declared problem (its costs, box, integrator and grid are kept).
-    :param hamiltonian: the control-affine net; its ``parts(q)`` give ``a``, ``B``.
+    :param hamiltonian: the control-affine net; its ``dynamics_parts(q)`` give ``a``, ``B``.
     :param k0: the first control interval of the copy (its grid is ``t_{k0} .. t_N``,
         shifted to start at 0).
-    :raises TypeError: for a net without ``parts`` (the paper's MLP ``h_θ`` defines no
+    :raises TypeError: for a net without ``dynamics_parts`` (the paper's MLP ``h_θ`` defines no
         ``f̂(q, u)`` away from its own minimiser).
     """
     require_learned_dynamics(hamiltonian)
@@ -61,11 +61,11 @@ def model_problem(problem: ControlProblem, hamiltonian, k0: int = 0) -> ControlP
     dtype = next(hamiltonian.parameters()).dtype
 
     def dynamics(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        a, b, _ = hamiltonian.parts(q.to(dtype))
+        a, b = hamiltonian.dynamics_parts(q.to(dtype))
         return (a + torch.einsum("bnm,bm->bn", b, u.to(dtype))).to(q.dtype)
 
     def dynamics_jacobian_u(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return hamiltonian.parts(q.to(dtype))[1].to(q.dtype)
+        return hamiltonian.dynamics_parts(q.to(dtype))[1].to(q.dtype)
 
     base = type(problem)
     attrs = {

@@ -474,12 +474,20 @@ class ControlAffineHamiltonianNet(_Scaled):
         l0 = self._l0(q) if self.declared_cost else out[:, n_out] * self.cost_scale
         return a, b_mat, l0
 
-    def parts(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(a(q) [B, n], B(q) [B, n, m], l₀(q) [B])``."""
+    def _body_out(self, q: torch.Tensor) -> torch.Tensor:
         out = self.body((q - self.q_shift) / self.q_scale)
         if self.skip is not None:
             out = out + self.skip((q - self.q_shift) / self.skip_scale)
-        return self._heads(out, q)
+        return out
+
+    def parts(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(a(q) [B, n], B(q) [B, n, m], l₀(q) [B])``."""
+        return self._heads(self._body_out(q), q)
+
+    def dynamics_parts(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(a(q) [B, n], B(q) [B, n, m])`` of ``f̂(q, u) = a + B u`` (no ``l₀``: the
+        direct planner's model evaluates the declared cost itself)."""
+        return self._dynamics_heads(self._body_out(q))
 
     def _control(self, b: torch.Tensor) -> torch.Tensor:
         u = -0.5 * b / self.control_weights

@@ -508,7 +508,7 @@ class NeuralPMP(BaseAlgorithm):
             if first and self.config.normalize
             else 0
         )
-        evals = iterations // self.config.eval_interval + 1
+        evals = iterations // self.config.eval_interval + 1 + self._final_check()
         trainer, start = self._forward_trainer(), self._iterations["forward"]
         loop = sum(trainer.iteration_cost(it) for it in range(start, start + iterations))
         return fixed + loop + evals * self._evaluation_cost()
@@ -605,6 +605,7 @@ class NeuralPMP(BaseAlgorithm):
             fit_scales(self._access, self._pool, pol, gen, cfg.batch_size)
             keep_going = advance_timesteps(self, callback, self._counts.total - before)
         reserve = self._evaluation_cost()
+        closing = reserve * (1 + self._final_check())  # the last validation(s)
         done, evaluated_last = 0, False
         while keep_going:
             if iterations is not None and done >= iterations:
@@ -615,7 +616,7 @@ class NeuralPMP(BaseAlgorithm):
             if (
                 iterations is None
                 and done > 0
-                and (self.num_timesteps + upcoming + reserve > budget)
+                and (self.num_timesteps + upcoming + closing > budget)
             ):
                 budget_ended = True
                 break
@@ -640,17 +641,42 @@ class NeuralPMP(BaseAlgorithm):
                 budget, self.num_timesteps - steps_at_start,
                 self._counts.rollout_evaluations - rollouts_at_start, needed,
             )  # fmt: skip
+        kept_cost = None
         if cfg.keep_best and self._best is not None:
             pol.load_state_dict(self._best["state"])
+            kept_cost = self._best["cost"]
         self._best = None
         if done > 0 and cfg.final_fit() > 0 and trainer.data.structured:
-            loss = trainer.data.final_fit(pol.hamiltonian, cfg.final_fit())
-            self.logger.record("train/loss_final_fit", loss)
+            keep_going = self._final_fit(trainer.data, kept_cost, callback) and keep_going
         if done > 0 and "forward" not in self._completed:
             self._completed.append("forward")
         pol.use_decoder_hamiltonian = "backward" in self._completed
         self._dump("forward", t_start, steps_at_start)
         return not keep_going
+
+    def _final_fit(self, data, kept_cost: float | None, callback) -> bool:
+        """Fit ``h_θ``'s dynamics heads to convergence on the local memory
+        (:meth:`~pmp_agents.training.tuples.TupleData.final_fit`, no new ``f``). With
+        ``keep_best`` (``kept_cost``: the kept checkpoint's validation J) the fitted model is
+        validated once (counted) and kept only if its J is lower. Return the callback's
+        "go on"."""
+        h = self.policy.hamiltonian
+        kept = copy.deepcopy(h.state_dict())
+        self.logger.record("train/loss_final_fit", data.final_fit(h, self.config.final_fit()))
+        if kept_cost is None:
+            return True
+        before = self._counts.total
+        j = self._validation_cost()
+        chosen = math.isfinite(j) and j < kept_cost
+        if not chosen:
+            h.load_state_dict(kept)
+        self.logger.record("train/final_fit_kept", float(chosen))
+        return advance_timesteps(self, callback, self._counts.total - before)
+
+    def _final_check(self) -> bool:
+        """Whether phase 1 ends with the final fit's validation (one more counted rollout)."""
+        cfg = self.config
+        return cfg.keep_best and cfg.final_fit() > 0 and hasattr(self.policy.hamiltonian, "parts")
 
     def _warn_warmup_not_done(self, budget: int, spent: int, rollouts: int, needed: int) -> None:
         """The budget ended phase 1 inside the warm-up: say what was not trained and why."""

@@ -22,10 +22,12 @@ class _ExactParts(torch.nn.Module):
         self.problem = problem
         self.unused = torch.nn.Parameter(torch.zeros(1, dtype=torch.float64))
 
-    def parts(self, q):
+    def dynamics_parts(self, q):
         zero = torch.zeros(q.shape[0], self.problem.control_dim, dtype=q.dtype)
-        a = self.problem.dynamics(q, zero)
-        return a, self.problem.dynamics_jacobian_u(q, zero), torch.zeros(q.shape[0], dtype=q.dtype)
+        return self.problem.dynamics(q, zero), self.problem.dynamics_jacobian_u(q, zero)
+
+    def parts(self, q):
+        return *self.dynamics_parts(q), torch.zeros(q.shape[0], dtype=q.dtype)
 
 
 @pytest.fixture(scope="module")
@@ -134,20 +136,22 @@ def test_direct_lqr_predicts_from_its_plan_and_survives_save_load(tmp_path):
     assert sweep.predict(obs)[1].shape == (3, 1 + steps * (2 * n + n * n))
 
 
-def test_final_fit_steps_default_to_10000_under_direct_lqr_only():
+def test_final_fit_steps_default_to_10000_in_every_mode():
     assert NeuralPMPConfig(control_mode="direct_lqr").final_fit() == 10_000
-    assert NeuralPMPConfig().final_fit() == 0
+    assert NeuralPMPConfig().final_fit() == 10_000
     assert NeuralPMPConfig(control_mode="direct_lqr", final_fit_steps=0).final_fit() == 0
     with pytest.raises(ValueError, match="final_fit_steps must be an integer >= 0 or None"):
         NeuralPMPConfig(final_fit_steps=-1).validate()
 
 
 def test_final_fit_lowers_the_tuple_error_without_new_evaluations():
-    model = NeuralPMP("Pendulum-cont", seed=0, forward_iterations=2, warmup_iterations=1)
+    model = NeuralPMP(
+        "Pendulum-cont", seed=0, forward_iterations=2, warmup_iterations=1, final_fit_steps=0
+    )
     model.learn(phase="forward")
     data = model._forward.data
     net = model.policy.hamiltonian
-    pool = {c: torch.cat([data.memory.column(c), data.local.column(c)]) for c in "qufl"}
+    pool = {c: data.local.column(c) for c in "qufl"}
 
     def error():
         with torch.no_grad():
@@ -159,3 +163,34 @@ def test_final_fit_lowers_the_tuple_error_without_new_evaluations():
     data.final_fit(net, 300)
     assert error() < 0.5 * before
     assert model._counts.total == evals
+
+
+def test_final_fit_is_kept_only_if_it_lowers_the_validation_cost(monkeypatch):
+    """With keep_best, the fitted model is validated once more (counted) and rolled back when
+    its J is not lower than the kept checkpoint's."""
+    from pmp_agents.training.tuples import TupleData
+
+    def ruin(self, net, steps, batch_size=512):  # a "fit" that makes the model useless
+        with torch.no_grad():
+            for p in net.parameters():
+                p.mul_(-3.0)
+        return 0.0
+
+    def settings(**kw):
+        base = dict(seed=0, forward_iterations=4, warmup_iterations=1, eval_interval=2,
+                    backward_iterations=0, final_fit_steps=50)  # fmt: skip
+        return {**base, **kw}
+
+    off = NeuralPMP("Pendulum-cont", **settings(keep_best=False))
+    off.learn()
+    monkeypatch.setattr(TupleData, "final_fit", ruin)
+    model = NeuralPMP("Pendulum-cont", **settings())
+    model.learn()
+    kept = NeuralPMP("Pendulum-cont", **settings(final_fit_steps=0))
+    kept.learn()
+    for a, b in zip(model.policy.hamiltonian.parameters(), kept.policy.hamiltonian.parameters()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)  # rolled back to the checkpoint
+    one = model._evaluation_cost()
+    assert model.num_timesteps == kept.num_timesteps + one  # the final validation is counted
+    assert model._forward_estimate(4) == kept._forward_estimate(4) + one
+    assert off._forward_estimate(4) == kept._forward_estimate(4)  # no final validation

@@ -13,6 +13,8 @@ net's ``B(q)`` where the flows' own controls leave it unidentified. At access le
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from pmp_agents.config import NeuralPMPConfig
@@ -202,34 +204,43 @@ class TupleData:
         return loss + regression_loss(l_hat / s_l, b["l"][:, 0] / s_l, kind)
 
     def final_fit(self, net, steps: int, batch_size: int = _FINAL_BATCH) -> float:
-        """Fit the dynamics heads of the structured ``net`` to convergence on every tuple in
-        the two memories (replay and local, pooled): ``steps`` Adam steps (learning rate
-        ``_FINAL_LR``, a fresh optimiser) on :meth:`_tuple_fit`, each component of ``f``
-        normalised by its spread over the pooled rows. Uses no new evaluation of ``f``.
+        """Fit the dynamics heads of the structured ``net`` to convergence on the local memory
+        (the random and centre controls at train states and the plan nodes: where the
+        controlled system goes): ``steps`` Adam steps from ``_FINAL_LR``, cosine-decayed to
+        0, with a fresh optimiser, on :meth:`_tuple_fit`, each component of ``f`` normalised
+        by its spread over those rows. Uses no new evaluation of ``f``.
 
         Why: in phase 1 the fit takes ``gradient_steps`` steps per iteration while the data
         moves; on ``CartPoleSwingUp-cont`` its pole-acceleration error on its own tuples
         stayed at median 1.4 (about 13 % of that row's RMS), and 10,000 more steps on the
         same memories took it to 0.03 (``docs/neural_pmp_generality.md``, session 20).
+        Session 21 measured the pool and the rate on runs' own memories (same section):
+        the replay's flow nodes spread far wider than the controlled paths, and a constant
+        rate ends on a noisy iterate; on ``CartPole-cont`` (seed 0, 200 test states) the
+        pooled constant-rate fit gave +59.7 %, the local cosine one +0.017 % (+0.667 %
+        without a final fit).
 
         :return: the last batch's loss.
         """
-        cols = ("q", "u", "f", "l")
-        parts = [m for m in (self.memory, self.local) if len(m) > 0]
-        if not parts or steps <= 0:
+        mem = self.local
+        if len(mem) == 0 or steps <= 0:
             return float("nan")
-        pool = {c: torch.cat([m.column(c) for m in parts]) for c in cols}
+        pool = {c: mem.column(c) for c in ("q", "u", "f", "l")}
         s_f = _spread(pool["f"])
         s_l = _spread(pool["l"])[0].clamp_min(1e-8)
-        rows = pool["q"].shape[0]
+        rows, steps = pool["q"].shape[0], int(steps)
         opt = torch.optim.Adam(net.parameters(), lr=_FINAL_LR)
+        decay = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda k: 0.5 * (1.0 + math.cos(math.pi * min(k, steps) / steps))
+        )
         loss = torch.full((), float("nan"))
-        for _ in range(int(steps)):
+        for _ in range(steps):
             idx = torch.randint(0, rows, (min(batch_size, rows),))
             loss = self._tuple_fit(net, {c: v[idx] for c, v in pool.items()}, s_f, s_l)
             opt.zero_grad()
             loss.backward()
             opt.step()
+            decay.step()
         return float(loss.detach())
 
     def local_fit(self, net) -> torch.Tensor:
