@@ -29,9 +29,12 @@ _SOLVERS = ("rk4", "odeint", "odeint_adjoint")
 #: (``act_replan_interval=None``); the same 64 as the scale fit's state window
 _LONG_HORIZON = 64
 _LONG_REPLAN = 5
-#: ``final_fit_steps=None``: 10,000 steps (session 21: on ``CartPoleSwingUp-cont`` 3,000 gave
-#: J 0.51 and 10,000 J 0.074; on CartPole-cont and Pendulum-cont 10,000 was as good as 3,000)
+#: ``final_fit_steps=None``: 25 steps per phase-1 iteration of the ``learn`` call, at most
+#: 10,000 (reached at the default 400 iterations; session 21: on ``CartPoleSwingUp-cont``
+#: 3,000 steps gave J 0.51 and 10,000 J 0.074; on CartPole-cont and Pendulum-cont 10,000 was
+#: as good as 3,000)
 _FINAL_FIT = 10_000
+_FINAL_FIT_PER_ITERATION = 25
 
 
 @dataclass(frozen=True)
@@ -96,8 +99,10 @@ class NeuralPMPConfig:
         control-affine ``h_θ``'s dynamics heads on its local memory, with a cosine-decayed
         rate (:meth:`~pmp_agents.training.tuples.TupleData.final_fit`; no new evaluation of
         ``f``; 0: off). With ``keep_best`` the fitted model is validated once more (counted)
-        and kept only if its validation J is lower. None (default since v0.10): 10,000 in
-        every control mode (v0.9: 10,000 under ``direct_lqr``, 0 otherwise).
+        and kept only if its validation J is lower. None (default since v0.10): 25 steps
+        per phase-1 iteration of the ``learn`` call, at most 10,000 (the default 400
+        iterations reach it), in every control mode (v0.9: 10,000 under ``direct_lqr``, 0
+        otherwise).
     :param n_validation_states: validation states (test distribution, the learner's own
         seed). None (default): ``min(32, max(8, 2048 // N))`` at ``N`` control steps, so
         that one validation rolls out at most about 2,048 state-steps (32 states up to
@@ -209,12 +214,13 @@ class NeuralPMPConfig:
             return self.act_replan_interval
         return 0 if int(num_steps) <= _LONG_HORIZON else _LONG_REPLAN
 
-    def final_fit(self) -> int:
-        """Steps of the fit after phase 1: ``final_fit_steps``, or ``_FINAL_FIT`` for None
-        (every control mode; only the control-affine ``h_θ`` has dynamics heads to fit)."""
+    def final_fit(self, iterations: int) -> int:
+        """Steps of the fit after ``iterations`` phase-1 iterations: ``final_fit_steps``, or
+        for None ``min(10,000, 25 · iterations)`` (every control mode; only the
+        control-affine ``h_θ`` has dynamics heads to fit)."""
         if self.final_fit_steps is not None:
             return self.final_fit_steps
-        return _FINAL_FIT
+        return min(_FINAL_FIT, _FINAL_FIT_PER_ITERATION * max(int(iterations), 0))
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -636,25 +636,26 @@ class NeuralPMP(BaseAlgorithm):
                 self._dump("forward", t_start, steps_at_start)
         if done > 0 and not evaluated_last:
             self._evaluate_and_keep(callback)
-        if budget_ended and self._iterations["forward"] <= cfg.warmup_iterations:
-            self._warn_warmup_not_done(
-                budget, self.num_timesteps - steps_at_start,
-                self._counts.rollout_evaluations - rollouts_at_start, needed,
-            )  # fmt: skip
         kept_cost = None
         if cfg.keep_best and self._best is not None:
             pol.load_state_dict(self._best["state"])
             kept_cost = self._best["cost"]
         self._best = None
-        if done > 0 and cfg.final_fit() > 0 and trainer.data.structured:
-            keep_going = self._final_fit(trainer.data, kept_cost, callback) and keep_going
+        if done > 0 and cfg.final_fit(done) > 0 and trainer.data.structured:
+            go_on = self._final_fit(trainer.data, cfg.final_fit(done), kept_cost, callback)
+            keep_going = keep_going and go_on
+        if budget_ended and self._iterations["forward"] <= cfg.warmup_iterations:
+            self._warn_warmup_not_done(
+                budget, self.num_timesteps - steps_at_start,
+                self._counts.rollout_evaluations - rollouts_at_start, needed,
+            )  # fmt: skip
         if done > 0 and "forward" not in self._completed:
             self._completed.append("forward")
         pol.use_decoder_hamiltonian = "backward" in self._completed
         self._dump("forward", t_start, steps_at_start)
         return not keep_going
 
-    def _final_fit(self, data, kept_cost: float | None, callback) -> bool:
+    def _final_fit(self, data, steps: int, kept_cost: float | None, callback) -> bool:
         """Fit ``h_θ``'s dynamics heads to convergence on the local memory
         (:meth:`~pmp_agents.training.tuples.TupleData.final_fit`, no new ``f``). With
         ``keep_best`` (``kept_cost``: the kept checkpoint's validation J) the fitted model is
@@ -662,7 +663,7 @@ class NeuralPMP(BaseAlgorithm):
         "go on"."""
         h = self.policy.hamiltonian
         kept = copy.deepcopy(h.state_dict())
-        self.logger.record("train/loss_final_fit", data.final_fit(h, self.config.final_fit()))
+        self.logger.record("train/loss_final_fit", data.final_fit(h, steps))
         if kept_cost is None:
             return True
         before = self._counts.total
@@ -676,7 +677,8 @@ class NeuralPMP(BaseAlgorithm):
     def _final_check(self) -> bool:
         """Whether phase 1 ends with the final fit's validation (one more counted rollout)."""
         cfg = self.config
-        return cfg.keep_best and cfg.final_fit() > 0 and hasattr(self.policy.hamiltonian, "parts")
+        steps = cfg.final_fit_steps
+        return cfg.keep_best and steps != 0 and hasattr(self.policy.hamiltonian, "parts")
 
     def _warn_warmup_not_done(self, budget: int, spent: int, rollouts: int, needed: int) -> None:
         """The budget ended phase 1 inside the warm-up: say what was not trained and why."""

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pmp_agents import NeuralPMP
-from pmp_agents.config import NeuralPMPConfig
+from pmp_agents.config import PRESETS, NeuralPMPConfig
 from pmp_agents.direct import direct_plan, lqr_gains, model_problem
 from pmp_agents.envs import get_problem
 from pmp_agents.nets import HamiltonianNet
@@ -136,10 +136,14 @@ def test_direct_lqr_predicts_from_its_plan_and_survives_save_load(tmp_path):
     assert sweep.predict(obs)[1].shape == (3, 1 + steps * (2 * n + n * n))
 
 
-def test_final_fit_steps_default_to_10000_in_every_mode():
-    assert NeuralPMPConfig(control_mode="direct_lqr").final_fit() == 10_000
-    assert NeuralPMPConfig().final_fit() == 10_000
-    assert NeuralPMPConfig(control_mode="direct_lqr", final_fit_steps=0).final_fit() == 0
+def test_final_fit_steps_default_to_25_per_iteration_up_to_10000_in_every_mode():
+    assert NeuralPMPConfig(control_mode="direct_lqr").final_fit(400) == 10_000
+    assert NeuralPMPConfig().final_fit(400) == 10_000
+    assert NeuralPMPConfig().final_fit(1000) == 10_000
+    assert NeuralPMPConfig().final_fit(4) == 100
+    assert NeuralPMPConfig(control_mode="direct_lqr", final_fit_steps=0).final_fit(400) == 0
+    assert NeuralPMPConfig(final_fit_steps=7).final_fit(400) == 7
+    assert PRESETS["paper"].final_fit(400) == 0
     with pytest.raises(ValueError, match="final_fit_steps must be an integer >= 0 or None"):
         NeuralPMPConfig(final_fit_steps=-1).validate()
 
