@@ -661,6 +661,8 @@ class NeuralPMP(BaseAlgorithm):
         ``keep_best`` (``kept_cost``: the kept checkpoint's validation J) the fitted model is
         validated once (counted) and kept only if its J is lower. Return the callback's
         "go on"."""
+        if len(data.local) == 0:  # local_samples = plan_queries = 0: nothing to fit on
+            return True
         h = self.policy.hamiltonian
         kept = copy.deepcopy(h.state_dict())
         self.logger.record("train/loss_final_fit", data.final_fit(h, steps))
