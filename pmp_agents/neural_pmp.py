@@ -641,8 +641,9 @@ class NeuralPMP(BaseAlgorithm):
             pol.load_state_dict(self._best["state"])
             kept_cost = self._best["cost"]
         self._best = None
-        if done > 0 and cfg.final_fit(done) > 0 and trainer.data.structured:
-            go_on = self._final_fit(trainer.data, cfg.final_fit(done), kept_cost, callback)
+        steps = cfg.final_fit(done)
+        if done > 0 and steps > 0 and trainer.data.structured:
+            go_on = self._final_fit(trainer.data, steps, kept_cost, callback)
             keep_going = keep_going and go_on
         if budget_ended and self._iterations["forward"] <= cfg.warmup_iterations:
             self._warn_warmup_not_done(
@@ -678,9 +679,8 @@ class NeuralPMP(BaseAlgorithm):
 
     def _final_check(self) -> bool:
         """Whether phase 1 ends with the final fit's validation (one more counted rollout)."""
-        cfg = self.config
-        steps = cfg.final_fit_steps
-        return cfg.keep_best and steps != 0 and hasattr(self.policy.hamiltonian, "parts")
+        cfg, structured = self.config, hasattr(self.policy.hamiltonian, "parts")
+        return cfg.keep_best and cfg.final_fit_steps != 0 and structured
 
     def _warn_warmup_not_done(self, budget: int, spent: int, rollouts: int, needed: int) -> None:
         """The budget ended phase 1 inside the warm-up: say what was not trained and why."""
