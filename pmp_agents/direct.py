@@ -62,7 +62,7 @@ def model_problem(problem: ControlProblem, hamiltonian, k0: int = 0) -> ControlP
 
     def dynamics(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         a, b = hamiltonian.dynamics_parts(q.to(dtype))
-        return (a + torch.einsum("bnm,bm->bn", b, u.to(dtype))).to(q.dtype)
+        return (a + torch.bmm(b, u.to(dtype).unsqueeze(-1)).squeeze(-1)).to(q.dtype)
 
     def dynamics_jacobian_u(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return hamiltonian.dynamics_parts(q.to(dtype))[1].to(q.dtype)

@@ -42,6 +42,21 @@ def _activation(name: str) -> type[nn.Module]:
     return ACTIVATIONS[name]
 
 
+class _MLP(nn.Sequential):
+    """An ``nn.Sequential`` of linear layers and activations whose forward calls each
+    layer's function directly (``F.linear``, the activation's ``forward``): the same values
+    bitwise, without the per-module call overhead that dominates tiny nets evaluated once
+    per integration stage (module hooks of the layers are not run)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self:
+            if isinstance(layer, nn.Linear):
+                x = nn.functional.linear(x, layer.weight, layer.bias)
+            else:
+                x = layer.forward(x)
+        return x
+
+
 def mlp(
     in_dim: int, hidden: Sequence[int], out_dim: int, activation: str = "tanh"
 ) -> nn.Sequential:
@@ -55,7 +70,7 @@ def mlp(
         layers += [nn.Linear(last, int(width)), act()]
         last = int(width)
     layers.append(nn.Linear(last, out_dim))
-    return nn.Sequential(*layers)
+    return _MLP(*layers)
 
 
 def _activation_derivative(act: nn.Module, a: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
@@ -474,10 +489,15 @@ class ControlAffineHamiltonianNet(_Scaled):
         l0 = self._l0(q) if self.declared_cost else out[:, n_out] * self.cost_scale
         return a, b_mat, l0
 
+    def _skip_term(self, q: torch.Tensor) -> torch.Tensor:
+        """The linear path ``W (q − q_shift)/s + c`` of ``linear_skip`` (``[B, width]``)."""
+        skip = self.skip
+        return nn.functional.linear((q - self.q_shift) / self.skip_scale, skip.weight, skip.bias)
+
     def _body_out(self, q: torch.Tensor) -> torch.Tensor:
         out = self.body((q - self.q_shift) / self.q_scale)
         if self.skip is not None:
-            out = out + self.skip((q - self.q_shift) / self.skip_scale)
+            out = out + self._skip_term(q)
         return out
 
     def parts(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -538,7 +558,7 @@ class ControlAffineHamiltonianNet(_Scaled):
         linears, derivs, z = _hidden_pass(self.body, x)
         out = torch.nn.functional.linear(z, linears[-1].weight, linears[-1].bias)
         if self.skip is not None:
-            out = out + self.skip((q - self.q_shift) / self.skip_scale)
+            out = out + self._skip_term(q)
         a, b_mat = self._dynamics_heads(out)
         b = torch.einsum("bnm,bn->bm", b_mat, p)
         u = self._control(b)
@@ -574,7 +594,7 @@ class ControlAffineHamiltonianNet(_Scaled):
         w_last = linears[-1].weight
         out = torch.nn.functional.linear(z, w_last, linears[-1].bias)
         if self.skip is not None:
-            out = out + self.skip((q - self.q_shift) / self.skip_scale)
+            out = out + self._skip_term(q)
         a, b_mat = self._dynamics_heads(out)
         b = torch.einsum("bnm,bn->bm", b_mat, p)
         u_free = -0.5 * b / self.control_weights
