@@ -4,9 +4,10 @@ For every initial state ``q0_b`` the oracle minimises the true finite-horizon co
 
     J_b(u) = Σ_k ∫_{t_k}^{t_{k+1}} l(q, u_k) dt + g(q(T)),   u_k ∈ [low, high],
 
-over the controls ``u [N, m]`` held constant on the env's own grid, through the
-differentiable batched :func:`pmp_agents.envs.rollout` (the env's integrator, so the
-controls replayed with ``env.step`` give the same cost to round-off). All ``B`` states (and
+over the controls ``u [N, m]`` held constant on the env's own grid, with the env's own
+integrator (so the controls replayed with ``env.step`` give the same cost to round-off):
+``J`` and ``∇_u J`` by the discrete adjoint of :mod:`pmp_agents.envs.adjoint` where it
+applies, else by autograd through :func:`pmp_agents.envs.rollout`. All ``B`` states (and
 all restarts) are optimised at once: they are independent problems, so the batch carries
 one L-BFGS memory, one line search and one convergence test *per problem*.
 
@@ -44,7 +45,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pmp_agents.envs import ControlProblem, Rollout, rollout
+from pmp_agents.envs import ControlProblem, Rollout, adjoint, rollout
 
 __all__ = [
     "ORACLE_SETTINGS",
@@ -456,6 +457,8 @@ class _Objective:
         self.centre, self.half = 0.5 * (low + high), 0.5 * (high - low)
         self.shape = (q0.shape[0], problem.num_steps, problem.control_dim)
         self.evals = 0
+        # the discrete adjoint gives the same J and gradient as autograd, 2-4x sooner
+        self.adjoint = adjoint.supports_adjoint(problem)
 
     def controls(self, z: torch.Tensor) -> torch.Tensor:
         u = self.centre + self.half * torch.sin(z.reshape(self.shape))
@@ -465,17 +468,23 @@ class _Objective:
         q0 = self.q0 if idx is None else self.q0[idx]
         u = self.centre + self.half * torch.sin(z.reshape(q0.shape[0], *self.shape[1:]))
         self.evals += 1
+        if self.adjoint:
+            return adjoint.total_cost(self.problem, q0, u)
         with torch.no_grad():
             return rollout(self.problem, q0, controls=u, compute_eval=False).total_cost
 
     def value_and_grad(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(J [B], ∇_z J [B, D], ∇_u J [B, N, m])``."""
         zz = z.reshape(self.shape)
-        u = (self.centre + self.half * torch.sin(zz)).detach().requires_grad_(True)
+        u = (self.centre + self.half * torch.sin(zz)).detach()
         self.evals += 1
-        with torch.enable_grad():
-            cost = rollout(self.problem, self.q0, controls=u, compute_eval=False).total_cost
-            (grad_u,) = torch.autograd.grad(cost.sum(), u)
+        if self.adjoint:
+            cost, grad_u = adjoint.cost_and_grad(self.problem, self.q0, u)
+        else:
+            u.requires_grad_(True)
+            with torch.enable_grad():
+                cost = rollout(self.problem, self.q0, controls=u, compute_eval=False).total_cost
+                (grad_u,) = torch.autograd.grad(cost.sum(), u)
         grad_z = grad_u * self.half * torch.cos(zz)
         return cost.detach(), grad_z.reshape(z.shape), grad_u
 

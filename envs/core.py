@@ -308,19 +308,29 @@ class ControlProblem:
         if self.integrator == "euler":
             return q + duration * self.dynamics(q, u), duration * self.running_cost(q, u)
         h = duration / self.substeps
-        half, sixth = 0.5 * h, h / 6.0
+        sixth = h / 6.0
         cost = torch.zeros(q.shape[0], dtype=q.dtype, device=q.device)
         for _ in range(self.substeps):
-            k1, c1 = self.dynamics(q, u), self.running_cost(q, u)
-            q2 = q + half * k1
-            k2, c2 = self.dynamics(q2, u), self.running_cost(q2, u)
-            q3 = q + half * k2
-            k3, c3 = self.dynamics(q3, u), self.running_cost(q3, u)
-            q4 = q + h * k3
-            k4, c4 = self.dynamics(q4, u), self.running_cost(q4, u)
-            q = q + sixth * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            q_next, points = self._rk4_substep(q, u, h)
+            c1, c2, c3, c4 = (self.running_cost(x, u) for x in points)
             cost = cost + sixth * (c1 + 2.0 * c2 + 2.0 * c3 + c4)
+            q = q_next
         return q, cost
+
+    def _rk4_substep(
+        self, q: torch.Tensor, u: torch.Tensor, h: float
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+        """One RK4 substep of length ``h`` holding ``u``: ``(q_next, (q₁, q₂, q₃, q₄))``, the
+        four stage points where ``f`` was evaluated (the running cost's quadrature nodes)."""
+        half = 0.5 * h
+        k1 = self.dynamics(q, u)
+        q2 = q + half * k1
+        k2 = self.dynamics(q2, u)
+        q3 = q + half * k2
+        k3 = self.dynamics(q3, u)
+        q4 = q + h * k3
+        k4 = self.dynamics(q4, u)
+        return q + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), (q, q2, q3, q4)
 
     def _step_single(self, q: np.ndarray, u: np.ndarray, duration: float):
         """One env step for a single state (float64 numpy in and out).

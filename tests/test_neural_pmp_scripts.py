@@ -93,3 +93,18 @@ def test_plan_timing_compares_the_two_hessians_on_the_same_states():
     res = neural_pmp_speed.time_plan_hessians("Pendulum-cont", batch=4, repeats=1)
     assert res["n"] == 2 and res["closed form s"] > 0 and res["autograd s"] > 0
     assert res["max |dq|"] < 1e-8  # the two Hessians give the same plan
+
+
+def test_speed_script_times_the_adjoint_against_autograd():
+    before = torch.get_num_threads()
+    try:
+        out = neural_pmp_speed.main(
+            ["--no-flows", "--rows", "--oracle-envs", "Pendulum-cont", "--direct-envs",
+             "Pendulum-cont", "--plan-batch", "3"]
+        )  # fmt: skip
+    finally:
+        torch.set_num_threads(before)
+    assert set(out["adjoint"]) == {"oracle Pendulum-cont", "direct plan Pendulum-cont"}
+    for res in out["adjoint"].values():
+        assert res["adjoint s"] > 0 and res["autograd s"] > 0 and res["batch"] == 3
+        assert res["max rel dJ"] < 1e-9  # the same optimisation, to round-off

@@ -17,6 +17,14 @@ default model with the nets' closed-form Hessian (``grad_hess``) and with autogr
 backward passes, on the same states:
 
     python -m pmp_agents.benchmark.neural_pmp_speed --no-flows --rows --plan-envs LQR-n16 LQR-n32
+
+``--oracle-envs`` times the oracle (``solve_oracle`` on ``--plan-batch`` test states) and
+``--direct-envs`` the direct plan on the untrained ``direct_lqr`` model (200 L-BFGS
+iterations), each with the discrete adjoint of :mod:`pmp_agents.envs.adjoint` and with
+autograd through the rollout:
+
+    python -m pmp_agents.benchmark.neural_pmp_speed --no-flows --rows \\
+        --oracle-envs CartPole-cont Acrobot-cont --direct-envs CartPoleSwingUp-cont
 """
 
 from __future__ import annotations
@@ -144,6 +152,42 @@ def time_plan_hessians(env_id: str, batch: int = 32, repeats: int = 2) -> dict[s
     return out
 
 
+def time_adjoint(env_id: str, batch: int = 32, direct: bool = False) -> dict[str, float]:
+    """Seconds of one :func:`~pmp_agents.baselines.oracle.solve_oracle` on the first
+    ``batch`` test states (rng 0) with the discrete adjoint (:mod:`pmp_agents.envs.adjoint`)
+    and with autograd through the rollout, and the largest relative difference of their
+    costs. ``direct``: instead, the direct plan (200 L-BFGS iterations from ``u = 0``) on the
+    learned model of the untrained ``direct_lqr`` default."""
+    from pmp_agents.baselines import oracle
+    from pmp_agents.direct import direct_plan, model_problem
+    from pmp_agents.envs import get_problem
+
+    torch.set_num_threads(1)
+    model = NeuralPMP(env_id, seed=0, verbose=0, control_mode="direct_lqr") if direct else None
+    problem = model.problem if direct else get_problem(env_id)
+    q0 = problem.sample_initial_states(batch, "test", np.random.default_rng(0))
+    out: dict[str, float] = {"n": problem.state_dim, "batch": batch, "direct": direct}
+    costs = {}
+    for name in ("adjoint", "autograd"):
+        with contextlib.ExitStack() as stack:
+            if name == "autograd":
+                stack.enter_context(
+                    mock.patch.object(oracle.adjoint, "supports_adjoint", lambda problem: False)
+                )
+            t0 = time.perf_counter()
+            if direct:
+                learned = model_problem(problem, model.policy.hamiltonian)
+                costs[name] = direct_plan(learned, q0, 200)[2]
+            else:
+                costs[name] = oracle.solve_oracle(problem, q0).total_cost
+            out[f"{name} s"] = time.perf_counter() - t0
+    out["ratio"] = out["autograd s"] / out["adjoint s"]
+    out["max rel dJ"] = float(
+        ((costs["adjoint"] - costs["autograd"]) / costs["autograd"]).abs().max()
+    )
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(
         prog="python -m pmp_agents.benchmark.neural_pmp_speed",
@@ -163,10 +207,17 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("--plan-batch", type=int, default=32, help="states per timed plan")
     parser.add_argument("--plan-repeats", type=int, default=2, help="best of this many plans")
+    parser.add_argument(
+        "--oracle-envs", nargs="*", default=[], help="time the oracle: adjoint vs autograd"
+    )
+    parser.add_argument(
+        "--direct-envs", nargs="*", default=[], help="time the direct plan: adjoint vs autograd"
+    )
     parser.add_argument("--json", default=None, help="write the numbers to this JSON file")
     args = parser.parse_args(argv)
     result: dict = {
         "env": args.env, "load_avg_start": os.getloadavg(), "learn": {}, "flows": {}, "plans": {},
+        "adjoint": {},
     }  # fmt: skip
     for preset in args.presets:
         for busy in [False, True] if args.busy else [False]:
@@ -191,6 +242,17 @@ def main(argv: list[str] | None = None) -> dict:
             f"({res['ratio']:.2f}x); max |dq| {res['max |dq|']:.1e}",
             flush=True,
         )
+    for direct, ids in ((False, args.oracle_envs), (True, args.direct_envs)):
+        for env_id in ids:
+            res = time_adjoint(env_id, args.plan_batch, direct)
+            what = "direct plan" if direct else "oracle"
+            result["adjoint"][f"{what} {env_id}"] = res
+            print(
+                f"{env_id} (n = {res['n']}) {what} of {res['batch']} states: adjoint "
+                f"{res['adjoint s']:.2f} s, autograd {res['autograd s']:.2f} s "
+                f"({res['ratio']:.2f}x); max relative |dJ| {res['max rel dJ']:.1e}",
+                flush=True,
+            )
     result["load_avg_end"] = os.getloadavg()
     print(f"load average: start {result['load_avg_start']}, end {result['load_avg_end']}")
     if args.json:
