@@ -119,6 +119,12 @@ class OracleResult:
 #:   is flat) and disagree per state by ~0.03. With the default ["zero", "bang-search"],
 #:   150 iterations: J 0.061 (restarts 0.070 / 0.145; final g 0.0017), KKT median 0.086,
 #:   max 1.7 (none converged to 1e-5): a swing-up, not a certified optimum; 134 CPU s.
+#:   Session 22 (32 test states, rng 12345): that J 0.0511 was far from optimal. The same
+#:   two restarts give J 0.0274 after 600 iterations and 0.0226 after 1500 (lower on all 32
+#:   states each time; KKT median 0.019 / 0.0036, max 0.07 / 0.83, 1 of 32 converged; 956 s
+#:   with the adjoint beside two jobs). A trained direct_lqr model had beaten the 150-iteration
+#:   J on 20 of 32 states. Default now 1500 iterations; still an upper bound, not a
+#:   certified optimum.
 #: - Acrobot (T=5, 100 steps, |τ| ≤ 5): L-BFGS from u=0, random or const+ stalled at mean
 #:   J ≈ 9.7 after 75 iterations (8 states, zero control 20.0); "pump-feedback"
 #:   (u = 4.5·sign(θ̇2)) only spins link 2 (tip never above 0.14, J ≥ 204). "bang-search"
@@ -148,7 +154,7 @@ ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     },
     "LQRUnevenProblem": {"inits": ["zero"], "max_iters": 100},
     "LQRNProblem": {"inits": ["zero"], "max_iters": 200},
-    "CartPoleSwingUpProblem": {"inits": ["zero", "bang-search"], "max_iters": 150},
+    "CartPoleSwingUpProblem": {"inits": ["zero", "bang-search"], "max_iters": 1500},
     "AcrobotProblem": {"inits": ["bang-search", "bang-search"], "max_iters": 150},
     "Quadrotor2DProblem": {"inits": ["zero", "lqr"], "max_iters": 200},
     "default": {"inits": ["zero", "lqr", "random", "random"], "max_iters": 300},
