@@ -110,6 +110,7 @@ def _check(problem: ControlProblem, q0: torch.Tensor, controls: torch.Tensor) ->
 def total_cost(problem: ControlProblem, q0: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
     """``J [B]`` of ``controls [B, N, m]`` from ``q0 [B, n]`` (no graph)."""
     _check(problem, q0, controls)
+    controls = controls.to(q0.dtype)  # as rollout converts them
     q_end, points = _forward(problem, q0, controls)
     n_int, n_pts = points.shape[:2]
     u = controls.transpose(0, 1)[:, None].expand(-1, n_pts, -1, -1)
@@ -144,6 +145,7 @@ def cost_and_grad(
     :raises ValueError: where :func:`supports_adjoint` is False, or on wrong shapes.
     """
     _check(problem, q0, controls)
+    controls = controls.to(q0.dtype)  # as rollout converts them
     b, n = q0.shape
     m = problem.control_dim
     grid = np.asarray(problem.time_grid, dtype=np.float64)
