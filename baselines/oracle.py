@@ -463,7 +463,7 @@ class _Objective:
         self.centre, self.half = 0.5 * (low + high), 0.5 * (high - low)
         self.shape = (q0.shape[0], problem.num_steps, problem.control_dim)
         self.evals = 0
-        # the discrete adjoint gives the same J and gradient as autograd, 2-4x sooner
+        # the discrete adjoint: the same J and gradient as autograd, 1.9-3.7x sooner (session 22)
         self.adjoint = adjoint.supports_adjoint(problem)
 
     def controls(self, z: torch.Tensor) -> torch.Tensor:

@@ -24,7 +24,8 @@ iterations), each with the discrete adjoint of :mod:`pmp_agents.envs.adjoint` an
 autograd through the rollout:
 
     python -m pmp_agents.benchmark.neural_pmp_speed --no-flows --rows \\
-        --oracle-envs CartPole-cont Acrobot-cont --direct-envs CartPoleSwingUp-cont
+        --oracle-envs Pendulum-cont CartPole-cont DoubleIntegrator-cont Quadrotor2D-cont \\
+        --direct-envs CartPoleSwingUp-cont
 """
 
 from __future__ import annotations
