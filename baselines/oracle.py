@@ -18,6 +18,12 @@ the bound is a stationary point in ``z``, as it should be at a constrained optim
 Convergence is reported in ``u``: the projected gradient ``u − clip(u − ∇_u J)`` (the KKT
 residual of the box-constrained problem) per state.
 
+Newton polish: the sine map is flat on the bounds, so where optimal controls sit on them
+(the swing-ups, the quadrotor) L-BFGS creeps and stops short of its tolerance. Every
+restart still above it is then polished by box-constrained Newton steps (control-limited
+DDP on the same integrator, :func:`pmp_agents.envs.ilqr.polish`), which fix clamped
+controls on their bounds exactly; ``J`` never rises, and most states end at KKT < 1e-7.
+
 Restarts: several initial control sequences can be optimised (zero, constant, bang-bang
 schedules, rolled-out feedbacks, seeded random ones, and for 2-D problems a grid
 dynamic-programming solution, :func:`grid_dp_controls`); the best per state is kept, and
@@ -45,7 +51,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pmp_agents.envs import ControlProblem, Rollout, adjoint, rollout
+from pmp_agents.envs import ControlProblem, Rollout, adjoint, ilqr, rollout
 
 __all__ = [
     "ORACLE_SETTINGS",
@@ -70,7 +76,9 @@ class OracleResult:
         beat every restart, so it was kept: the oracle is never worse than zero control),
         ``projected_grad_norm [B]`` (∞-norm of the KKT residual of the
         kept solution), ``converged [B]`` (that residual < ``max(gtol, 1e-5)``),
-        ``n_converged``, ``mean_cost``, ``objective_evaluations`` and the settings used.
+        ``n_converged``, ``mean_cost``, ``objective_evaluations``, ``polished`` (rows the
+        Newton polish ran on), ``lbfgs_mean_cost`` (the best restart's mean ``J`` before
+        the polish) and the settings used.
     """
 
     controls: torch.Tensor
@@ -123,15 +131,25 @@ class OracleResult:
 #:   two restarts give J 0.0274 after 600 iterations and 0.0226 after 1500 (lower on all 32
 #:   states each time; KKT median 0.019 / 0.0036, max 0.07 / 0.83, 1 of 32 converged; 956 s
 #:   with the adjoint beside two jobs). A trained direct_lqr model had beaten the 150-iteration
-#:   J on 20 of 32 states. Default now 1500 iterations; still an upper bound, not a
-#:   certified optimum.
+#:   J on 20 of 32 states. 1500 iterations was the default in session 22.
+#:   Session 23: L-BFGS in z is flat where controls sit on the bounds; the Newton polish
+#:   (box-constrained DDP, :func:`pmp_agents.envs.ilqr.polish`, 60 iterations) fixes them
+#:   there. Same states: 150 + polish J 0.02123 (210 s), **300 + polish J 0.02101** (245 s,
+#:   KKT < 1e-5 on 28 of 32, median 1.7e-8), 1500 + polish 0.02088 (31 of 32 converged),
+#:   1500 alone 0.02257 (956 s). Default 300 iterations and the polish. The restarts still
+#:   end in different basins on a few states (150 vs 300 iterations: 2 of 32 states differ,
+#:   by up to 21 %), so J* remains an upper bound, now a KKT point on most states.
 #: - Acrobot (T=5, 100 steps, |τ| ≤ 5): L-BFGS from u=0, random or const+ stalled at mean
 #:   J ≈ 9.7 after 75 iterations (8 states, zero control 20.0); "pump-feedback"
 #:   (u = 4.5·sign(θ̇2)) only spins link 2 (tip never above 0.14, J ≥ 204). "bang-search"
 #:   (best of 2048 random 20-piece bang-bang schedules, J 2.5) is the basin L-BFGS needs.
 #:   Default two "bang-search" draws, 150 iterations, 16 states: J 0.549 (restarts 0.580 /
 #:   0.705, per-state spread median 25%; final g 0.043), KKT median 0.011, max 0.39 (none
-#:   converged to 1e-5); 273 CPU s.
+#:   converged to 1e-5); 273 CPU s. Session 23 (32 test states, rng 12345): 1500
+#:   iterations give J 0.45295 (13 of 32 converged, 1985 s); 150 iterations and the Newton
+#:   polish (53 iterations) give 0.45294, every state within 1e-4 of it and **all 32 at KKT
+#:   < 1e-7** (364 s beside two jobs). L-BFGS alone at 150 iterations had given 0.524 on
+#:   these states (session 21), 16 % above.
 #: - Quadrotor2D (T=3, 60 steps): from u=0 (hover thrust), 200 iterations, 16 states:
 #:   J 0.763 (zero control 2508; final g 0.014), KKT median 0.67, max 3.7 (none converged:
 #:   aggressive manoeuvres put thrusts on the bounds), 182 CPU s. A random restart (8
@@ -142,7 +160,10 @@ class OracleResult:
 #:   200 states: mean J 0.591 (median 0.544), 432 s wall. KKT residuals still do not reach
 #:   1e-5; the evidence is agreement with a third start: L-BFGS from a NeuralPMP model's
 #:   own closed-loop controls ends at most 0.4 % below it on the 49 states where that model
-#:   had beaten the u=0 oracle.
+#:   had beaten the u=0 oracle. Session 23 (the first 64 of the 2000 test states, rng 0):
+#:   the Newton polish brings every state to KKT < 1e-7, 200 iterations + polish giving J
+#:   0.62277 (L-BFGS alone 0.62744, -0.74 %) in 322 s, and 50 + polish (70 Newton
+#:   iterations) the same J per state to 3e-5 in 108 s. Default now 50 iterations.
 ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     "PendulumProblem": {"inits": ["zero"], "max_iters": 200},
     "CartPoleProblem": {"inits": ["zero"], "max_iters": 300},
@@ -154,9 +175,9 @@ ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     },
     "LQRUnevenProblem": {"inits": ["zero"], "max_iters": 100},
     "LQRNProblem": {"inits": ["zero"], "max_iters": 200},
-    "CartPoleSwingUpProblem": {"inits": ["zero", "bang-search"], "max_iters": 1500},
+    "CartPoleSwingUpProblem": {"inits": ["zero", "bang-search"], "max_iters": 300},
     "AcrobotProblem": {"inits": ["bang-search", "bang-search"], "max_iters": 150},
-    "Quadrotor2DProblem": {"inits": ["zero", "lqr"], "max_iters": 200},
+    "Quadrotor2DProblem": {"inits": ["zero", "lqr"], "max_iters": 50},
     "default": {"inits": ["zero", "lqr", "random", "random"], "max_iters": 300},
 }
 
@@ -168,6 +189,10 @@ MAX_BACKTRACKS = 6
 MAX_STEP_Z = 1.0
 #: a state stops after this many consecutive iterations without progress
 STALL_ITERS = 6
+#: Newton iterations of the polish after L-BFGS, at most: rows whose KKT residual is above
+#: gtol, each stopping at its own convergence (53 and 70 were needed on the acrobot and the
+#: quadrotor, session 23)
+POLISH_ITERS = 100
 #: ``report['converged']`` flags states whose KKT residual is below this (or gtol if larger)
 CONVERGED_KKT = 1e-5
 
@@ -625,6 +650,28 @@ def _batched_lbfgs(
     return z, f, kkt, iters
 
 
+def _polish(problem, q0, controls, cost, kkt, iterations, gtol, verbose) -> int:
+    """Newton-polish (:func:`pmp_agents.envs.ilqr.polish`) the rows of ``controls
+    [R·B, N, m]`` whose KKT residual is above ``gtol``, in place with ``cost`` and ``kkt``
+    where it lowers ``J``. Returns how many rows were polished."""
+    rows = torch.nonzero(kkt >= gtol).flatten()
+    if iterations <= 0 or rows.numel() == 0 or problem.state_dim > adjoint.MAX_STATE_DIM:
+        return 0
+    t0 = time.perf_counter()
+    out = ilqr.polish(problem, q0[rows], controls[rows], iterations, gtol)
+    lower = out["cost"] < cost[rows]
+    keep = rows[lower]
+    controls[keep], cost[keep] = out["controls"][lower], out["cost"][lower]
+    kkt[keep] = out["kkt"][lower]
+    if verbose:
+        print(
+            f"  oracle polish: {rows.numel()} rows, {out['iterations']} Newton iterations, "
+            f"{int(lower.sum())} lowered, max KKT {float(kkt.max()):.2e}, "
+            f"{time.perf_counter() - t0:.1f} s"
+        )
+    return int(rows.numel())
+
+
 def solve_oracle(
     problem: ControlProblem,
     q0: torch.Tensor,
@@ -635,6 +682,7 @@ def solve_oracle(
     init: torch.Tensor | None = None,
     gtol: float = 1e-7,
     ftol: float = 1e-12,
+    polish_iters: int | None = None,
     verbose: bool = False,
 ) -> OracleResult:
     """Minimise ``J`` over piecewise-constant controls for every state of ``q0``.
@@ -652,6 +700,11 @@ def solve_oracle(
         (KKT residual) is below this.
     :param ftol: ... or when ``STALL_ITERS`` iterations in a row lower its ``J`` by less
         than this (relative) or find no acceptable step.
+    :param polish_iters: after L-BFGS, Newton iterations of the box-constrained DDP of
+        :func:`pmp_agents.envs.ilqr.polish` on every restart whose KKT residual is still
+        above ``gtol`` (``J`` never rises; 0: off). Default :data:`POLISH_ITERS`; skipped
+        where the problem has more than :data:`~pmp_agents.envs.adjoint.MAX_STATE_DIM`
+        states (dense second derivatives).
     :param verbose: print progress.
     :return: :class:`OracleResult` with the best controls per state over all restarts.
     """
@@ -702,10 +755,14 @@ def solve_oracle(
     z0 = torch.asin(ratio).reshape(u0.shape[0], -1)
     obj = _Objective(problem, q0.repeat(n_restarts, 1))
     z, cost, kkt, n_iter = _batched_lbfgs(obj, z0, iters, gtol, ftol, verbose=verbose, log=print)
+    controls_all = obj.controls(z)
+    lbfgs_cost = cost.reshape(n_restarts, b).amin(0).clone()
+    polish = settings.get("polish_iters", POLISH_ITERS) if polish_iters is None else polish_iters
+    polished = _polish(problem, obj.q0, controls_all, cost, kkt, int(polish), gtol, verbose)
     cost = cost.reshape(n_restarts, b)
     kkt = kkt.reshape(n_restarts, b)
     best = cost.argmin(0)
-    controls_all = obj.controls(z).reshape(n_restarts, b, problem.num_steps, problem.control_dim)
+    controls_all = controls_all.reshape(n_restarts, b, problem.num_steps, problem.control_dim)
     arange = torch.arange(b)
     controls = controls_all[best, arange].clone()
     best_kkt = kkt[best, arange]
@@ -738,9 +795,13 @@ def solve_oracle(
         "n_states": b,
         "mean_cost": float(total.mean()),
         "objective_evaluations": obj.evals,
+        "polish_iters": int(polish),
+        "lbfgs_mean_cost": float(lbfgs_cost.mean()),
+        "polished": polished,
         "gtol": gtol,
         "ftol": ftol,
-        "method": "batched L-BFGS (per-state memory, Armijo backtracking), u = c + h·sin(z)",
+        "method": "batched L-BFGS (per-state memory, Armijo backtracking), u = c + h·sin(z)"
+        + (", then box-constrained Newton (DDP) polish" if polished else ""),
     }
     if not math.isfinite(report["mean_cost"]):
         raise FloatingPointError("the oracle ended with non-finite costs; see report.")

@@ -207,7 +207,7 @@ def test_initial_guesses_stay_inside_box():
 def test_mountaincar_long_horizon_beats_its_initial_guesses():
     problem = get_problem("MountainCar-cont", horizon=200.0, dt=1.0, substeps=2)
     q0 = _states(problem, 8)
-    res = solve_oracle(problem, q0, max_iters=15)
+    res = solve_oracle(problem, q0, max_iters=15, polish_iters=0)  # L-BFGS alone
     zero = _zero_cost(problem, q0)
     assert torch.all(res.total_cost <= zero)
     assert float(res.total_cost.mean()) < 0.1 * float(zero.mean())

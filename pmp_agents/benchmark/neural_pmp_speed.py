@@ -180,7 +180,7 @@ def time_adjoint(env_id: str, batch: int = 32, direct: bool = False) -> dict[str
                 learned = model_problem(problem, model.policy.hamiltonian)
                 costs[name] = direct_plan(learned, q0, 200)[2]
             else:
-                costs[name] = oracle.solve_oracle(problem, q0).total_cost
+                costs[name] = oracle.solve_oracle(problem, q0, polish_iters=0).total_cost  # L-BFGS
             out[f"{name} s"] = time.perf_counter() - t0
     out["ratio"] = out["autograd s"] / out["adjoint s"]
     out["max rel dJ"] = float(
