@@ -137,6 +137,11 @@ class NeuralPMPConfig:
     :param act_direct_iterations: ``direct_lqr``: L-BFGS iterations of the acting plan on
         the learned model (:mod:`pmp_agents.direct`) at the episode start (the plan queries
         of phase 1 run 20).
+    :param act_direct_polish: ``direct_lqr``: Newton iterations of the box-constrained DDP
+        (:func:`pmp_agents.envs.ilqr.polish`) on the learned model after those L-BFGS
+        iterations, at most (0: none; the plan queries never polish). On the cart-pole
+        swing-up 60 took the package from J 0.078 / 0.272 to 0.033 / 0.031 (seeds 0 / 1;
+        session 23).
     :param solver: ``"rk4"``, ``"odeint"`` or ``"odeint_adjoint"`` for training flows.
     :param solver_method: torchdiffeq method of the ``odeint`` solvers.
     :param substeps: RK4 steps per control interval of training flows.
@@ -182,6 +187,7 @@ class NeuralPMPConfig:
     act_continuation_steps: int = 8
     act_replan_interval: int | None = None
     act_direct_iterations: int = 200
+    act_direct_polish: int = 60
     solver: str = "rk4"
     solver_method: str | None = None
     substeps: int = 1
@@ -255,6 +261,7 @@ class NeuralPMPConfig:
         non_negative = (
             "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",
             "warmup_iterations", "backward_iterations", "hamiltonian_lr_outputs",
+            "act_direct_polish",
             "act_continuation_steps",
         )  # fmt: skip
         for names, low in ((positive, 1), (non_negative, 0)):

@@ -418,11 +418,13 @@ class DirectLQR:
         must be control-affine: :func:`~pmp_agents.direct.model_problem`).
     :param problem: the declared problem (costs, box, grid; never its ``f``).
     :param iterations: L-BFGS iterations of each plan.
+    :param polish: Newton iterations of the box-constrained DDP after them.
     """
 
-    def __init__(self, policy, problem, iterations: int) -> None:
+    def __init__(self, policy, problem, iterations: int, polish: int = 0) -> None:
         require_learned_dynamics(policy.acting_hamiltonian)
         self.policy, self.problem, self.iterations = policy, problem, int(iterations)
+        self.polish = int(polish)
         self.n, self.m = problem.state_dim, problem.control_dim
         self.num_steps = problem.num_steps
 
@@ -438,7 +440,7 @@ class DirectLQR:
         """``(x̂ [B, N−k0+1, n], û [B, N−k0, m], K [B, N−k0, m, n], Ĵ [B])`` from ``q0`` at
         ``t_{k0}``."""
         learned = model_problem(self.problem, self.policy.acting_hamiltonian, k0)
-        states, controls, cost = direct_plan(learned, q0, self.iterations)
+        states, controls, cost = direct_plan(learned, q0, self.iterations, self.polish)
         return states, controls, lqr_gains(learned, states, controls), cost
 
     def start(self, q0: torch.Tensor, k0: int, deterministic: bool) -> torch.Tensor:
@@ -470,7 +472,7 @@ def make_controller(
     """The controller of a :data:`~pmp_agents.config.CONTROL_MODES` name (``direct_lqr``
     needs the declared ``problem``)."""
     if mode == "direct_lqr":
-        return DirectLQR(policy, problem, cfg.act_direct_iterations)
+        return DirectLQR(policy, problem, cfg.act_direct_iterations, cfg.act_direct_polish)
     midpoint = mode.endswith("_midpoint")
     family = mode[: -len("_midpoint")] if midpoint else mode
     if family == "sweep_feedback":

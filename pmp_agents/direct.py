@@ -26,7 +26,7 @@ import copy
 import numpy as np
 import torch
 
-from pmp_agents.envs import ControlProblem
+from pmp_agents.envs import ControlProblem, ilqr
 
 __all__ = ["direct_plan", "lqr_gains", "model_problem", "require_learned_dynamics"]
 
@@ -79,35 +79,24 @@ def model_problem(problem: ControlProblem, hamiltonian, k0: int = 0) -> ControlP
 
 
 def direct_plan(
-    learned: ControlProblem, q0: torch.Tensor, iterations: int
+    learned: ControlProblem, q0: torch.Tensor, iterations: int, polish_iters: int = 0
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Minimise the model's cost over the controls from ``u = 0`` (box centre).
 
     :param learned: a :func:`model_problem`.
     :param q0: start states ``[B, n]``.
     :param iterations: L-BFGS iterations.
+    :param polish_iters: Newton iterations of the box-constrained DDP after them
+        (:func:`pmp_agents.envs.ilqr.polish`; 0: none).
     :return: ``(x̂ [B, N+1, n], û [B, N, m], Ĵ [B])`` (float64, no graph; ``N`` the
         learned problem's steps).
     """
     from pmp_agents.baselines.oracle import solve_oracle  # the oracle imports the envs
 
-    res = solve_oracle(learned, q0, restarts=["zero"], max_iters=int(iterations))
+    res = solve_oracle(
+        learned, q0, restarts=["zero"], max_iters=int(iterations), polish_iters=int(polish_iters)
+    )
     return res.rollout.states.detach(), res.controls.detach(), res.total_cost.detach()
-
-
-def _psd(m: torch.Tensor) -> torch.Tensor:
-    """The nearest symmetric positive semi-definite matrices of ``m [..., d, d]``."""
-    w, v = torch.linalg.eigh(0.5 * (m + m.transpose(-1, -2)))
-    return (v * w.clamp_min(0.0)[..., None, :]) @ v.transpose(-1, -2)
-
-
-def _jacobian_rows(out: torch.Tensor, x: torch.Tensor, **kw) -> torch.Tensor:
-    """``∂out_i/∂x`` for every column ``i`` of ``out [B, k]``: ``[B, k, d]`` (``x [B, d]``)."""
-    rows = [
-        torch.autograd.grad(out[:, i].sum(), x, retain_graph=True, **kw)[0]
-        for i in range(out.shape[1])
-    ]
-    return torch.stack([torch.zeros_like(x) if r is None else r for r in rows], 1)
 
 
 def lqr_gains(learned: ControlProblem, states: torch.Tensor, controls: torch.Tensor):
@@ -122,27 +111,4 @@ def lqr_gains(learned: ControlProblem, states: torch.Tensor, controls: torch.Ten
     :param states: ``x̂ [B, N+1, n]``; ``controls``: ``û [B, N, m]``.
     :return: ``K [B, N, m, n]`` (float64).
     """
-    n, m = learned.state_dim, learned.control_dim
-    b, steps = controls.shape[:2]
-    durations = np.diff(np.asarray(learned.time_grid, dtype=np.float64))
-    eye = 1e-9 * torch.eye(m, dtype=torch.float64)
-    with torch.enable_grad():
-        x_n = states[:, -1].detach().clone().requires_grad_(True)
-        g_x = torch.autograd.grad(learned.terminal_cost(x_n).sum(), x_n, create_graph=True)[0]
-        p_mat = _psd(_jacobian_rows(g_x, x_n, allow_unused=True).detach())
-        gains = torch.zeros(b, steps, m, n, dtype=torch.float64)
-        for k in reversed(range(steps)):
-            z = torch.cat([states[:, k], controls[:, k]], 1).detach().clone()
-            z.requires_grad_(True)
-            x_next, cost = learned.integrate_interval(z[:, :n], z[:, n:], float(durations[k]))
-            jac = _jacobian_rows(x_next, z).detach()
-            c_z = torch.autograd.grad(cost.sum(), z, create_graph=True)[0]
-            hess = _psd(_jacobian_rows(c_z, z, allow_unused=True).detach())
-            a_k, b_k = jac[:, :, :n], jac[:, :, n:]
-            q_k, n_k, r_k = hess[:, :n, :n], hess[:, :n, n:], hess[:, n:, n:] + eye
-            btp = b_k.transpose(1, 2) @ p_mat
-            k_k = torch.linalg.solve(r_k + btp @ b_k, btp @ a_k + n_k.transpose(1, 2))
-            gains[:, k] = k_k
-            p_mat = q_k + a_k.transpose(1, 2) @ p_mat @ (a_k - b_k @ k_k) - n_k @ k_k
-            p_mat = 0.5 * (p_mat + p_mat.transpose(1, 2))
-    return gains
+    return ilqr.riccati(ilqr.linearise(learned, states, controls))[1]

@@ -50,6 +50,17 @@ def test_direct_plan_on_an_exact_model_reaches_the_riccati_optimum(lqr):
     torch.testing.assert_close(controls, exact.controls, rtol=0, atol=1e-3)
 
 
+def test_the_newton_polish_finishes_a_short_plan(lqr):
+    """5 L-BFGS iterations stop far from the optimum; the polish after them reaches it (the
+    acting plan's ``act_direct_polish``)."""
+    problem, learned, q0 = lqr
+    exact = problem.riccati_optimum(q0)
+    short = direct_plan(learned, q0, iterations=5)[2]
+    polished = direct_plan(learned, q0, iterations=5, polish_iters=5)[2]
+    assert float(((short - exact.cost) / exact.cost).min()) > 1e-3
+    torch.testing.assert_close(polished, exact.cost, rtol=1e-5, atol=0)  # RK4 vs exact ZOH
+
+
 def test_lqr_gains_of_an_exact_linear_model_are_the_riccati_gains(lqr):
     """For a linear-quadratic problem the gains do not depend on the plan, and the RK4 map's
     linearisation and cost Hessians give the zero-order-hold Riccati gains to RK4 accuracy."""
