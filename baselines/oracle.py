@@ -133,12 +133,13 @@ class OracleResult:
 #:   with the adjoint beside two jobs). A trained direct_lqr model had beaten the 150-iteration
 #:   J on 20 of 32 states. 1500 iterations was the default in session 22.
 #:   Session 23: L-BFGS in z is flat where controls sit on the bounds; the Newton polish
-#:   (box-constrained DDP, :func:`pmp_agents.envs.ilqr.polish`, 60 iterations) fixes them
-#:   there. Same states: 150 + polish J 0.02123 (210 s), **300 + polish J 0.02101** (245 s,
-#:   KKT < 1e-5 on 28 of 32, median 1.7e-8), 1500 + polish 0.02088 (31 of 32 converged),
-#:   1500 alone 0.02257 (956 s). Default 300 iterations and the polish. The restarts still
-#:   end in different basins on a few states (150 vs 300 iterations: 2 of 32 states differ,
-#:   by up to 21 %), so J* remains an upper bound, now a KKT point on most states.
+#:   (box-constrained DDP, :func:`pmp_agents.envs.ilqr.polish`) fixes them there. Same
+#:   states, polish at most 60 iterations: 150 + polish J 0.02123 (210 s), 300 + polish
+#:   0.02101 (245 s, KKT < 1e-5 on 28 of 32, median 1.7e-8), 1500 + polish 0.02088 (31 of
+#:   32), 1500 alone 0.02257 (956 s). The default, 300 + polish (at most 100): J 0.02076,
+#:   31 of 32 converged, 329 s, the lowest J on every state of all these runs. The
+#:   restarts still end in different basins on a few states (150 vs 300 iterations: 2 of 32
+#:   differ, by up to 21 %), so J* remains an upper bound, now a KKT point on most states.
 #: - Acrobot (T=5, 100 steps, |τ| ≤ 5): L-BFGS from u=0, random or const+ stalled at mean
 #:   J ≈ 9.7 after 75 iterations (8 states, zero control 20.0); "pump-feedback"
 #:   (u = 4.5·sign(θ̇2)) only spins link 2 (tip never above 0.14, J ≥ 204). "bang-search"
