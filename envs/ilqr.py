@@ -174,12 +174,11 @@ def riccati(model: dict, controls=None, low=None, high=None, mu=None, project: b
         ``u + δu``; None: no box (the LQR of a plan).
     :param mu: per-state regularisation added to ``Q_uu``'s diagonal ``[B]`` (None: 1e-9).
     :param project: project the Hessians onto the PSD cone (the convex model).
-    :return: ``(d [B, N, m], K [B, N, m, n], expected [B, 2], grad_u [B, N, m], failed
-        [B])``: the feed-forward steps, the feedback gains (``δu = d − K δx``), the model's
-        predicted change of ``J`` as ``α·e₀ + α²·e₁`` for a step ``α d``, the exact
-        ``∂J/∂u_k`` (``c_u + B_kᵀ λ_{k+1}``, the discrete costate ``λ``), and where some
-        ``Q_uu`` was not positive definite (only without ``project``; those rows' steps are
-        not descent steps: raise ``mu``).
+    :return: ``(d [B, N, m], K [B, N, m, n], grad_u [B, N, m], failed [B])``: the
+        feed-forward steps, the feedback gains (``δu = d − K δx``), the exact ``∂J/∂u_k``
+        (``c_u + B_kᵀ λ_{k+1}``, the discrete costate ``λ``), and where some ``Q_uu`` was
+        not positive definite (only without ``project``; those rows' steps are not descent
+        steps: raise ``mu``).
     """
     a_all, b_all, c_z, c_zz = model["A"], model["B"], model["c_z"], model["c_zz"]
     b, steps, n, m = b_all.shape[0], b_all.shape[1], b_all.shape[2], b_all.shape[3]
@@ -192,7 +191,6 @@ def riccati(model: dict, controls=None, low=None, high=None, mu=None, project: b
     feed = torch.zeros(b, steps, m, dtype=torch.float64)
     gains = torch.zeros(b, steps, m, n, dtype=torch.float64)
     grad_u = torch.zeros(b, steps, m, dtype=torch.float64)
-    expected = torch.zeros(b, 2, dtype=torch.float64)
     failed = torch.zeros(b, dtype=torch.bool)
     for k in reversed(range(steps)):
         a_k, b_k = a_all[:, k], b_all[:, k]
@@ -220,15 +218,13 @@ def riccati(model: dict, controls=None, low=None, high=None, mu=None, project: b
             reduced = q_uu * free[:, :, None] * free[:, None, :] + torch.diag_embed(1.0 - free)
             gain = torch.linalg.solve(reduced, q_ux * free[..., None])
         feed[:, k], gains[:, k] = d, gain
-        expected[:, 0] += (d * q_u).sum(-1)
-        expected[:, 1] += 0.5 * (d[:, None, :] @ q_uu @ d[..., None])[:, 0, 0]
         # V(x) with δu = d − K δx
         kt = gain.transpose(1, 2)
         d_col = d[..., None]
         v_x = q_x + (q_ux.transpose(1, 2) @ d_col - kt @ (q_uu @ d_col + q_u[..., None]))[..., 0]
         v_xx = q_xx + kt @ q_uu @ gain - kt @ q_ux - q_ux.transpose(1, 2) @ gain
         v_xx = 0.5 * (v_xx + v_xx.transpose(1, 2))
-    return feed, gains, expected, grad_u, failed
+    return feed, gains, grad_u, failed
 
 
 def _closed_loop(problem, q0, states, controls, feed, gains, alphas, low, high):
@@ -308,15 +304,18 @@ def polish(
         if idx.numel() == 0:
             break
         model = linearise(problem, x[idx], u[idx], second_order)
-        feed, gains, _, grad_u, failed = riccati(
+        feed, gains, grad_u, failed = riccati(
             model, u[idx], low, high, mu[idx], project=not second_order
         )
-        while bool(failed.any()) and bool((mu[idx][failed] <= _MU_MAX).all()):
-            sub = torch.nonzero(failed).flatten()
+        # raise μ on the rows whose Q_uu was indefinite, each until it passes its cap
+        retry = failed & (mu[idx] <= _MU_MAX)
+        while bool(retry.any()):
+            sub = torch.nonzero(retry).flatten()
             mu[idx[sub]] = mu[idx[sub]] * _MU_UP
             part = {key: val[sub] for key, val in model.items()}
             out = riccati(part, u[idx[sub]], low, high, mu[idx[sub]], project=False)
-            feed[sub], gains[sub], failed[sub] = out[0], out[1], out[4]
+            feed[sub], gains[sub], failed[sub] = out[0], out[1], out[3]
+            retry = failed & (mu[idx] <= _MU_MAX)
         kkt[idx] = kkt_residual(u[idx], grad_u, low, high)
         stop = (kkt[idx] < gtol) | failed
         if it == int(iterations):

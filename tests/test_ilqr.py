@@ -52,7 +52,7 @@ def test_linearisation_matches_autograd_and_the_costates_give_the_adjoint_gradie
         torch.testing.assert_close(model["B"][i, k], full[:, n:], rtol=1e-10, atol=1e-12)
     low = torch.as_tensor(problem._low_np, dtype=torch.float64)
     high = torch.as_tensor(problem._high_np, dtype=torch.float64)
-    grad_u = ilqr.riccati(model, u, low, high)[3]
+    grad_u = ilqr.riccati(model, u, low, high)[2]
     _, expected = adjoint.cost_and_grad(problem, q0, u)
     scale = float(expected.abs().max())
     torch.testing.assert_close(grad_u, expected, rtol=1e-9, atol=1e-12 * scale)
