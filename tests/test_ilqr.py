@@ -164,3 +164,25 @@ def test_the_oracle_polish_lowers_j_where_l_bfgs_stopped_short():
     assert polished.report["polished"] > 0
     assert torch.all(polished.total_cost < plain.total_cost)
     assert polished.report["max_projected_grad_norm"] < plain.report["max_projected_grad_norm"]
+
+
+def test_riccati_flags_an_indefinite_stage_per_row_and_mu_clears_it():
+    """Without the PSD projection, a row whose ``Q_uu`` is indefinite is flagged on its own
+    (the other row is not), and a large enough ``μ`` on that row alone clears the flag."""
+    problem = get_problem("Pendulum-cont")
+    q0 = _states(problem, 2)
+    u = _random_controls(problem, 2, seed=3, scale=0.3)
+    states = rollout(problem, q0, controls=u, compute_eval=False).states.detach()
+    model = ilqr.linearise(problem, states, u)
+    n = problem.state_dim
+    curvature = float(model["c_zz"][0, :, n:, n:].abs().max())
+    model["c_zz"][0, 5, n:, n:] -= 10.0 * curvature + 1.0  # one negative stage on row 0
+    low = torch.as_tensor(problem._low_np, dtype=torch.float64)
+    high = torch.as_tensor(problem._high_np, dtype=torch.float64)
+    small = torch.full((2,), 1e-9, dtype=torch.float64)
+    failed = ilqr.riccati(model, u, low, high, small, project=False)[3]
+    assert failed.tolist() == [True, False]
+    big = torch.tensor([1e3 * (10.0 * curvature + 1.0), 1e-9], dtype=torch.float64)
+    assert not ilqr.riccati(model, u, low, high, big, project=False)[3].any()
+    # with the projection the same model is convex: nothing to flag
+    assert not ilqr.riccati(model, u, low, high, small, project=True)[3].any()
