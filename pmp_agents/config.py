@@ -35,6 +35,9 @@ _LONG_REPLAN = 5
 #: as good as 3,000)
 _FINAL_FIT = 10_000
 _FINAL_FIT_PER_ITERATION = 25
+#: ``refine_rounds=None`` under ``direct_lqr`` (session 24: on the cart-pole swing-up, seed 1,
+#: J 0.0994 after phase 1's final fit, 0.0233 after one round, 0.0224 after two)
+_REFINE_DIRECT = 2
 
 
 @dataclass(frozen=True)
@@ -103,6 +106,17 @@ class NeuralPMPConfig:
         per phase-1 iteration of the ``learn`` call, at most 10,000 (the default 400
         iterations reach it), in every control mode (v0.9: 10,000 under ``direct_lqr``, 0
         otherwise).
+    :param refine_rounds: after phase 1's final fit, rounds of: the acting plans (the full
+        acting planner: under ``direct_lqr`` ``act_direct_iterations`` L-BFGS iterations
+        and the polish, not the plan queries' 20) from ``plan_queries`` train states,
+        ``f`` at their nodes (counted, ``plan_queries · N`` at most), and the final fit
+        again, validated (counted) and kept only where the validation J is lower
+        (:meth:`refine`). The plan queries of phase 1 follow the plans of the model of
+        their time; these follow the final model's, which is where the acting goes. None
+        (default): 2 under ``direct_lqr`` and 0 in the other modes, whose plan queries
+        already use the acting planner. On the cart-pole swing-up (``direct_lqr``, seed 1,
+        32 test states) one round took J from 0.0994 to 0.0233 and two to 0.0224 (J*
+        0.0208), for 2,560 evaluations each (session 24).
     :param n_validation_states: validation states (test distribution, the learner's own
         seed). None (default): ``min(32, max(8, 2048 // N))`` at ``N`` control steps, so
         that one validation rolls out at most about 2,048 state-steps (32 states up to
@@ -173,6 +187,7 @@ class NeuralPMPConfig:
     plan_queries: int = 32
     keep_best: bool = True
     final_fit_steps: int | None = None
+    refine_rounds: int | None = None
     n_validation_states: int | None = None
     eval_interval: int = 100
     forward_iterations: int = 400
@@ -228,6 +243,12 @@ class NeuralPMPConfig:
             return self.final_fit_steps
         return min(_FINAL_FIT, _FINAL_FIT_PER_ITERATION * max(int(iterations), 0))
 
+    def refine(self) -> int:
+        """Rounds of :attr:`refine_rounds` (None: ``2`` under ``direct_lqr``, else 0)."""
+        if self.refine_rounds is not None:
+            return self.refine_rounds
+        return _REFINE_DIRECT if self.control_mode == "direct_lqr" else 0
+
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
@@ -276,6 +297,11 @@ class NeuralPMPConfig:
             raise ValueError(
                 f"final_fit_steps must be an integer >= 0 or None; received {steps!r}."
             )
+        rounds = self.refine_rounds
+        if rounds is not None and (
+            isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 0
+        ):
+            raise ValueError(f"refine_rounds must be an integer >= 0 or None; received {rounds!r}.")
         k_re = self.act_replan_interval
         if k_re is not None and (isinstance(k_re, bool) or not isinstance(k_re, int) or k_re < 0):
             raise ValueError(
@@ -332,6 +358,7 @@ PRESETS: dict[str, NeuralPMPConfig] = {
         plan_queries=0,
         keep_best=False,
         final_fit_steps=0,
+        refine_rounds=0,
         forward_iterations=600,
         warmup_iterations=0,
         backward_iterations=300,

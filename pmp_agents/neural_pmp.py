@@ -508,10 +508,10 @@ class NeuralPMP(BaseAlgorithm):
             if first and self.config.normalize
             else 0
         )
-        evals = iterations // self.config.eval_interval + 1 + self._final_check()
+        evals = iterations // self.config.eval_interval + 1
         trainer, start = self._forward_trainer(), self._iterations["forward"]
         loop = sum(trainer.iteration_cost(it) for it in range(start, start + iterations))
-        return fixed + loop + evals * self._evaluation_cost()
+        return fixed + loop + evals * self._evaluation_cost() + self._closing_cost()
 
     def _forward_trainer(self) -> ForwardTrainer:
         if self._forward is None:
@@ -523,14 +523,23 @@ class NeuralPMP(BaseAlgorithm):
             )  # fmt: skip
         return self._forward
 
-    def _plan_nodes(self, q0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(q̂ [B, N, n], û [B, N, m])``: the acting plans from ``q0`` (where the plan
-        queries evaluate ``f``): the direct plans under ``direct_lqr``, else the acting
-        sweep's extremals with the acting net's minimiser along them."""
+    def _plan_nodes(
+        self, q0: torch.Tensor, acting: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(q̂ [B, N, n], û [B, N, m])``: the plans from ``q0`` (where the plan queries
+        evaluate ``f``): the direct plans under ``direct_lqr`` (20 L-BFGS iterations; with
+        ``acting``, the acting plan's iterations and polish), else the acting sweep's
+        extremals with the acting net's minimiser along them."""
         q0 = torch.as_tensor(q0, dtype=torch.float64)
-        if self.config.control_mode == "direct_lqr":
+        cfg = self.config
+        if cfg.control_mode == "direct_lqr":
             learned = model_problem(self._problem, self.policy.acting_hamiltonian)
-            states, controls, _ = direct_plan(learned, q0, _QUERY_ITERATIONS)
+            its, polish = (
+                (cfg.act_direct_iterations, cfg.act_direct_polish)
+                if acting
+                else (_QUERY_ITERATIONS, 0)
+            )
+            states, controls, _ = direct_plan(learned, q0, its, polish)
             return states[:, :-1], controls
         q_hat, p_hat, _, _ = self.plan_extremal(q0)
         h = self.policy.acting_hamiltonian
@@ -605,7 +614,7 @@ class NeuralPMP(BaseAlgorithm):
             fit_scales(self._access, self._pool, pol, gen, cfg.batch_size)
             keep_going = advance_timesteps(self, callback, self._counts.total - before)
         reserve = self._evaluation_cost()
-        closing = reserve * (1 + self._final_check())  # the last validation(s)
+        closing = reserve + self._closing_cost()  # the last validation and what follows
         done, evaluated_last = 0, False
         while keep_going:
             if iterations is not None and done >= iterations:
@@ -643,8 +652,12 @@ class NeuralPMP(BaseAlgorithm):
         self._best = None
         steps = cfg.final_fit(done)
         if done > 0 and steps > 0 and trainer.data.structured:
-            go_on = self._final_fit(trainer.data, steps, kept_cost, callback)
+            go_on, kept_cost = self._final_fit(trainer.data, steps, kept_cost, callback)
             keep_going = keep_going and go_on
+            for _ in range(cfg.refine() if cfg.plan_queries > 0 else 0):
+                if not keep_going:
+                    break
+                keep_going, kept_cost = self._refine_round(trainer, steps, kept_cost, callback)
         if budget_ended and self._iterations["forward"] <= cfg.warmup_iterations:
             self._warn_warmup_not_done(
                 budget, self.num_timesteps - steps_at_start,
@@ -656,31 +669,58 @@ class NeuralPMP(BaseAlgorithm):
         self._dump("forward", t_start, steps_at_start)
         return not keep_going
 
-    def _final_fit(self, data, steps: int, kept_cost: float | None, callback) -> bool:
+    def _final_fit(
+        self, data, steps: int, kept_cost: float | None, callback
+    ) -> tuple[bool, float | None]:
         """Fit ``h_θ``'s dynamics heads to convergence on the local memory
         (:meth:`~pmp_agents.training.tuples.TupleData.final_fit`, no new ``f``). With
         ``keep_best`` (``kept_cost``: the kept checkpoint's validation J) the fitted model is
         validated once (counted) and kept only if its J is lower. Return the callback's
-        "go on"."""
+        "go on" and the kept model's validation J."""
         if len(data.local) == 0:  # local_samples = plan_queries = 0: nothing to fit on
-            return True
+            return True, kept_cost
         h = self.policy.hamiltonian
         kept = copy.deepcopy(h.state_dict())
         self.logger.record("train/loss_final_fit", data.final_fit(h, steps))
         if kept_cost is None:
-            return True
+            return True, None
         before = self._counts.total
         j = self._validation_cost()
         chosen = math.isfinite(j) and j < kept_cost
         if not chosen:
             h.load_state_dict(kept)
         self.logger.record("train/final_fit_kept", float(chosen))
-        return advance_timesteps(self, callback, self._counts.total - before)
+        go_on = advance_timesteps(self, callback, self._counts.total - before)
+        return go_on, (j if chosen else kept_cost)
+
+    def _refine_round(
+        self, trainer, steps: int, kept_cost: float | None, callback
+    ) -> tuple[bool, float | None]:
+        """One round of ``refine_rounds``: ``f`` at the nodes of the acting plans from
+        ``plan_queries`` train states (counted), then :meth:`_final_fit`. Return the
+        callback's "go on" and the kept model's validation J."""
+        pick = self._pool[torch.randint(0, self._pool.shape[0], (self.config.plan_queries,))]
+        before = self._counts.total
+        q_plan, u_plan = self._plan_nodes(pick, acting=True)
+        self.logger.record("train/refine_nodes", float(trainer.data.push_plan(q_plan, u_plan)))
+        if not advance_timesteps(self, callback, self._counts.total - before):
+            return False, kept_cost
+        return self._final_fit(trainer.data, steps, kept_cost, callback)
 
     def _final_check(self) -> bool:
         """Whether phase 1 ends with the final fit's validation (one more counted rollout)."""
         cfg, structured = self.config, hasattr(self.policy.hamiltonian, "parts")
         return cfg.keep_best and cfg.final_fit_steps != 0 and structured
+
+    def _closing_cost(self) -> int:
+        """Counted evaluations after phase 1's loop and its last validation, at most: the
+        final fit's validation and each refine round's plan nodes and validation."""
+        cfg, check = self.config, self._final_check()
+        rounds = cfg.refine() if cfg.plan_queries > 0 and cfg.final_fit_steps != 0 else 0
+        if not hasattr(self.policy.hamiltonian, "parts"):
+            rounds = 0
+        plan = cfg.plan_queries * self._access.num_steps
+        return (check + rounds * check) * self._evaluation_cost() + rounds * plan
 
     def _warn_warmup_not_done(self, budget: int, spent: int, rollouts: int, needed: int) -> None:
         """The budget ended phase 1 inside the warm-up: say what was not trained and why."""

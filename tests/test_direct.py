@@ -209,3 +209,38 @@ def test_final_fit_is_kept_only_if_it_lowers_the_validation_cost(monkeypatch):
     assert model.num_timesteps == kept.num_timesteps + one  # the final validation is counted
     assert model._forward_estimate(4) == kept._forward_estimate(4) + one
     assert off._forward_estimate(4) == kept._forward_estimate(4)  # no final validation
+
+
+def test_refine_rounds_default_to_two_under_direct_lqr_and_zero_elsewhere():
+    assert NeuralPMPConfig(control_mode="direct_lqr").refine() == 2
+    assert NeuralPMPConfig().refine() == 0
+    assert NeuralPMPConfig(refine_rounds=3).refine() == 3
+    assert NeuralPMPConfig(control_mode="direct_lqr", refine_rounds=0).refine() == 0
+    assert PRESETS["paper"].refine() == 0
+    with pytest.raises(ValueError, match="refine_rounds must be an integer >= 0 or None"):
+        NeuralPMPConfig(refine_rounds=-1).validate()
+
+
+def test_refine_rounds_count_their_plan_nodes_and_validations_and_never_raise_the_kept_j():
+    """Each round queries ``f`` at the acting plans' nodes from ``plan_queries`` train states
+    and validates the refitted model (both counted, both in the budget's estimate); the kept
+    model's validation J is never above the model without rounds."""
+
+    def make(rounds):
+        return NeuralPMP(
+            "LQR-n2", seed=0, control_mode="direct_lqr", forward_iterations=4,
+            warmup_iterations=1, eval_interval=2, backward_iterations=0, plan_queries=4,
+            act_direct_iterations=10, act_direct_polish=3, final_fit_steps=50,
+            refine_rounds=rounds,
+        )  # fmt: skip
+
+    base, refined = make(0), make(2)
+    estimates = base._forward_estimate(4), refined._forward_estimate(4)
+    base.learn()
+    refined.learn()
+    nodes = 4 * base._problem.num_steps
+    one = base._evaluation_cost()
+    assert refined.num_timesteps == base.num_timesteps + 2 * (nodes + one)
+    assert estimates[1] == estimates[0] + 2 * (nodes + one)
+    assert estimates[1] >= refined.num_timesteps
+    assert refined._validation_cost() <= base._validation_cost() + 1e-12
