@@ -716,11 +716,11 @@ class NeuralPMP(BaseAlgorithm):
         """Counted evaluations after phase 1's loop and its last validation, at most: the
         final fit's validation and each refine round's plan nodes and validation."""
         cfg, check = self.config, self._final_check()
-        rounds = cfg.refine() if cfg.plan_queries > 0 and cfg.final_fit_steps != 0 else 0
-        if not hasattr(self.policy.hamiltonian, "parts"):
-            rounds = 0
+        structured = hasattr(self.policy.hamiltonian, "parts")
+        refines = cfg.plan_queries > 0 and cfg.final_fit_steps != 0 and structured
+        rounds = cfg.refine() if refines else 0
         plan = cfg.plan_queries * self._access.num_steps
-        return (check + rounds * check) * self._evaluation_cost() + rounds * plan
+        return (1 + rounds) * check * self._evaluation_cost() + rounds * plan
 
     def _warn_warmup_not_done(self, budget: int, spent: int, rollouts: int, needed: int) -> None:
         """The budget ended phase 1 inside the warm-up: say what was not trained and why."""
