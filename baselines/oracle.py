@@ -140,6 +140,13 @@ class OracleResult:
 #:   31 of 32 converged, 329 s, the lowest J on every state of all these runs. The
 #:   restarts still end in different basins on a few states (150 vs 300 iterations: 2 of 32
 #:   differ, by up to 21 %), so J* remains an upper bound, now a KKT point on most states.
+#:   Session 24 (the first 200 test states of rng 0): those KKT points are local. Trained
+#:   direct_lqr models beat ["zero", "bang-search"] (J 0.021451, 208 s) on 22-29 states,
+#:   by up to 3.5x. Random restarts end lower than either (0.02115 each, zero 0.02266,
+#:   bang-search 0.03519): with 2 of them J 0.020152 (188 s), with 4 J 0.019961 (252 s,
+#:   all 200 converged, within 0.5 % of the best known per state, the minimum over all
+#:   these runs and five models). Default now zero, bang-search and 4 random.
+#:   On the 32 states above the same default gives J 0.019982 (98 s; the 0.02076 was 3.9 % high).
 #: - Acrobot (T=5, 100 steps, |τ| ≤ 5): L-BFGS from u=0, random or const+ stalled at mean
 #:   J ≈ 9.7 after 75 iterations (8 states, zero control 20.0); "pump-feedback"
 #:   (u = 4.5·sign(θ̇2)) only spins link 2 (tip never above 0.14, J ≥ 204). "bang-search"
@@ -176,7 +183,10 @@ ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     },
     "LQRUnevenProblem": {"inits": ["zero"], "max_iters": 100},
     "LQRNProblem": {"inits": ["zero"], "max_iters": 200},
-    "CartPoleSwingUpProblem": {"inits": ["zero", "bang-search"], "max_iters": 300},
+    "CartPoleSwingUpProblem": {
+        "inits": ["zero", "bang-search", "random", "random", "random", "random"],
+        "max_iters": 300,
+    },
     "AcrobotProblem": {"inits": ["bang-search", "bang-search"], "max_iters": 150},
     "Quadrotor2DProblem": {"inits": ["zero", "lqr"], "max_iters": 50},
     "default": {"inits": ["zero", "lqr", "random", "random"], "max_iters": 300},
