@@ -117,7 +117,8 @@ class NeuralPMPConfig:
         already use the acting planner. On the cart-pole swing-up (``direct_lqr``, seed 1,
         32 test states) one round took J from 0.0994 to 0.0233 and two to 0.0224 (J*
         0.0208), for 2,560 evaluations each; the package gives +6.1 to +7.4 % over seeds
-        0–4 on 200 test states (session 24). On the acrobot the refits raise the validation J and are undone.
+        0–4 on 200 test states (session 24). On the acrobot the refits raise the validation
+        J and are undone.
     :param n_validation_states: validation states (test distribution, the learner's own
         seed). None (default): ``min(32, max(8, 2048 // N))`` at ``N`` control steps, so
         that one validation rolls out at most about 2,048 state-steps (32 states up to
