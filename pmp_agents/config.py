@@ -292,23 +292,12 @@ class NeuralPMPConfig:
                 value = getattr(self, name)
                 if isinstance(value, bool) or not isinstance(value, int) or value < low:
                     raise ValueError(f"{name} must be an integer >= {low}; received {value!r}.")
-        steps = self.final_fit_steps
-        if steps is not None and (
-            isinstance(steps, bool) or not isinstance(steps, int) or steps < 0
-        ):
-            raise ValueError(
-                f"final_fit_steps must be an integer >= 0 or None; received {steps!r}."
-            )
-        rounds = self.refine_rounds
-        if rounds is not None and (
-            isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 0
-        ):
-            raise ValueError(f"refine_rounds must be an integer >= 0 or None; received {rounds!r}.")
-        k_re = self.act_replan_interval
-        if k_re is not None and (isinstance(k_re, bool) or not isinstance(k_re, int) or k_re < 0):
-            raise ValueError(
-                f"act_replan_interval must be an integer >= 0 or None; received {k_re!r}."
-            )
+        for name in ("final_fit_steps", "refine_rounds", "act_replan_interval"):
+            value = getattr(self, name)
+            if value is not None and (
+                isinstance(value, bool) or not isinstance(value, int) or value < 0
+            ):
+                raise ValueError(f"{name} must be an integer >= 0 or None; received {value!r}.")
         n_val = self.n_validation_states
         if n_val is not None and (
             isinstance(n_val, bool) or not isinstance(n_val, int) or n_val < 1

@@ -654,7 +654,7 @@ class NeuralPMP(BaseAlgorithm):
         if done > 0 and steps > 0 and trainer.data.structured:
             go_on, kept_cost = self._final_fit(trainer.data, steps, kept_cost, callback)
             keep_going = keep_going and go_on
-            for _ in range(cfg.refine() if cfg.plan_queries > 0 else 0):
+            for _ in range(self._refine_rounds()):
                 if not keep_going:
                     break
                 keep_going, kept_cost = self._refine_round(trainer, steps, kept_cost, callback)
@@ -715,12 +715,16 @@ class NeuralPMP(BaseAlgorithm):
     def _closing_cost(self) -> int:
         """Counted evaluations after phase 1's loop and its last validation, at most: the
         final fit's validation and each refine round's plan nodes and validation."""
-        cfg, check = self.config, self._final_check()
-        structured = hasattr(self.policy.hamiltonian, "parts")
-        refines = cfg.plan_queries > 0 and cfg.final_fit_steps != 0 and structured
-        rounds = cfg.refine() if refines else 0
+        cfg, rounds = self.config, self._refine_rounds()
         plan = cfg.plan_queries * self._access.num_steps
-        return (1 + rounds) * check * self._evaluation_cost() + rounds * plan
+        return (1 + rounds) * self._final_check() * self._evaluation_cost() + rounds * plan
+
+    def _refine_rounds(self) -> int:
+        """Refine rounds after the final fit: :meth:`NeuralPMPConfig.refine`, where there are
+        plan queries and a final fit of a structured ``h_θ``, else 0."""
+        cfg, structured = self.config, hasattr(self.policy.hamiltonian, "parts")
+        runs = cfg.plan_queries > 0 and cfg.final_fit_steps != 0 and structured
+        return cfg.refine() if runs else 0
 
     def _warn_warmup_not_done(self, budget: int, spent: int, rollouts: int, needed: int) -> None:
         """The budget ended phase 1 inside the warm-up: say what was not trained and why."""
