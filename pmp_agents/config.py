@@ -158,6 +158,13 @@ class NeuralPMPConfig:
         iterations, at most (0: none; the plan queries never polish). On the cart-pole
         swing-up 60 took the package from J 0.078 / 0.272 to 0.033 / 0.031 (seeds 0 / 1;
         session 23).
+    :param act_direct_restarts: ``direct_lqr``: starts of each acting plan, ``u = 0`` (the
+        box centre) and ``act_direct_restarts − 1`` fixed random control sequences (seeded,
+        the same for every state, so a state's plan does not depend on its batch); the plan
+        with the lowest cost on the learned model is kept. Plan time grows in proportion.
+        A non-convex problem's plan from one start ends in a local minimum on some states: on
+        the cart-pole swing-up (64 validation states, the session-24 models of seeds 0 / 1)
+        1 / 4 / 6 starts give +7.1 / +1.2 / +0.4 % and +8.4 / +1.7 / +1.0 % against the oracle.
     :param solver: ``"rk4"``, ``"odeint"`` or ``"odeint_adjoint"`` for training flows.
     :param solver_method: torchdiffeq method of the ``odeint`` solvers.
     :param substeps: RK4 steps per control interval of training flows.
@@ -205,6 +212,7 @@ class NeuralPMPConfig:
     act_replan_interval: int | None = None
     act_direct_iterations: int = 200
     act_direct_polish: int = 60
+    act_direct_restarts: int = 6
     solver: str = "rk4"
     solver_method: str | None = None
     substeps: int = 1
@@ -280,6 +288,7 @@ class NeuralPMPConfig:
             "n_train_states", "batch_size", "hamiltonian_batch_size", "gradient_steps",
             "buffer_size", "search_interval", "eval_interval",
             "substeps", "act_sweep_iterations", "act_control_nodes", "act_direct_iterations",
+            "act_direct_restarts",
         )  # fmt: skip
         non_negative = (
             "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",

@@ -419,12 +419,15 @@ class DirectLQR:
     :param problem: the declared problem (costs, box, grid; never its ``f``).
     :param iterations: L-BFGS iterations of each plan.
     :param polish: Newton iterations of the box-constrained DDP after them.
+    :param restarts: starts of each plan (:func:`~pmp_agents.direct.direct_plan`).
     """
 
-    def __init__(self, policy, problem, iterations: int, polish: int = 0) -> None:
+    def __init__(
+        self, policy, problem, iterations: int, polish: int = 0, restarts: int = 1
+    ) -> None:
         require_learned_dynamics(policy.acting_hamiltonian)
         self.policy, self.problem, self.iterations = policy, problem, int(iterations)
-        self.polish = int(polish)
+        self.polish, self.restarts = int(polish), int(restarts)
         self.n, self.m = problem.state_dim, problem.control_dim
         self.num_steps = problem.num_steps
 
@@ -440,7 +443,9 @@ class DirectLQR:
         """``(x̂ [B, N−k0+1, n], û [B, N−k0, m], K [B, N−k0, m, n], Ĵ [B])`` from ``q0`` at
         ``t_{k0}``."""
         learned = model_problem(self.problem, self.policy.acting_hamiltonian, k0)
-        states, controls, cost = direct_plan(learned, q0, self.iterations, self.polish)
+        states, controls, cost = direct_plan(
+            learned, q0, self.iterations, self.polish, self.restarts
+        )
         return states, controls, lqr_gains(learned, states, controls), cost
 
     def start(self, q0: torch.Tensor, k0: int, deterministic: bool) -> torch.Tensor:
@@ -472,7 +477,10 @@ def make_controller(
     """The controller of a :data:`~pmp_agents.config.CONTROL_MODES` name (``direct_lqr``
     needs the declared ``problem``)."""
     if mode == "direct_lqr":
-        return DirectLQR(policy, problem, cfg.act_direct_iterations, cfg.act_direct_polish)
+        return DirectLQR(
+            policy, problem, cfg.act_direct_iterations, cfg.act_direct_polish,
+            cfg.act_direct_restarts,
+        )  # fmt: skip
     midpoint = mode.endswith("_midpoint")
     family = mode[: -len("_midpoint")] if midpoint else mode
     if family == "sweep_feedback":

@@ -8,8 +8,9 @@ and the plan queries of phase 1 under it use three pieces:
   control box and the grid are the declared ones (free under SPEC §8); the true ``f`` is
   never called.
 * :func:`direct_plan`: L-BFGS over the piecewise-constant controls of that problem from
-  ``u = 0`` (the oracle's solver, :func:`pmp_agents.baselines.oracle.solve_oracle`, run on
-  the model): the plan ``(x̂_k, û_k)`` and its predicted cost ``Ĵ``.
+  ``u = 0`` and fixed random starts (the oracle's solver,
+  :func:`pmp_agents.baselines.oracle.solve_oracle`, run on the model): the plan
+  ``(x̂_k, û_k)`` with the lowest predicted cost ``Ĵ``.
 * :func:`lqr_gains`: the time-varying LQR of the model's discrete linearisation around the
   plan, with the Hessians of the model's interval cost and of ``g`` (projected onto the
   positive semi-definite cone): gains ``K_k`` so that ``u = û_k − K_k (q − x̂_k)``.
@@ -78,23 +79,54 @@ def model_problem(problem: ControlProblem, hamiltonian, k0: int = 0) -> ControlP
     return learned
 
 
+#: seeds the fixed random starts of :func:`direct_plan`
+_RESTART_SEED = 0
+
+
+def restart_controls(learned: ControlProblem, restarts: int) -> torch.Tensor:
+    """The ``restarts − 1`` random starts of :func:`direct_plan`: control sequences
+    ``[restarts − 1, N, m]`` (float64) uniform in the inner 90 % of the box, drawn from a fixed
+    seed, so they are the same for every state and every call on ``N`` steps."""
+    low = torch.as_tensor(learned._low_np, dtype=torch.float64)
+    high = torch.as_tensor(learned._high_np, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(_RESTART_SEED)
+    shape = (int(restarts) - 1, learned.num_steps, learned.control_dim)
+    x = torch.rand(shape, generator=gen, dtype=torch.float64) * 1.8 - 0.9
+    return 0.5 * (low + high) + 0.5 * (high - low) * x
+
+
 def direct_plan(
-    learned: ControlProblem, q0: torch.Tensor, iterations: int, polish_iters: int = 0
+    learned: ControlProblem,
+    q0: torch.Tensor,
+    iterations: int,
+    polish_iters: int = 0,
+    restarts: int = 1,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Minimise the model's cost over the controls from ``u = 0`` (box centre).
+    """Minimise the model's cost over the controls from ``u = 0`` (box centre) and from
+    ``restarts − 1`` fixed random controls (:func:`restart_controls`); per state the plan with
+    the lowest ``Ĵ`` is kept.
 
     :param learned: a :func:`model_problem`.
     :param q0: start states ``[B, n]``.
     :param iterations: L-BFGS iterations.
     :param polish_iters: Newton iterations of the box-constrained DDP after them
         (:func:`pmp_agents.envs.ilqr.polish`; 0: none).
+    :param restarts: starts per state (1: ``u = 0`` alone); the work grows in proportion.
     :return: ``(x̂ [B, N+1, n], û [B, N, m], Ĵ [B])`` (float64, no graph; ``N`` the
         learned problem's steps).
     """
     from pmp_agents.baselines.oracle import solve_oracle  # the oracle imports the envs
 
+    init = None
+    if int(restarts) > 1:
+        init = restart_controls(learned, restarts)[:, None].expand(-1, q0.shape[0], -1, -1)
     res = solve_oracle(
-        learned, q0, restarts=["zero"], max_iters=int(iterations), polish_iters=int(polish_iters)
+        learned,
+        q0,
+        restarts=["zero"],
+        max_iters=int(iterations),
+        polish_iters=int(polish_iters),
+        init=init,
     )
     return res.rollout.states.detach(), res.controls.detach(), res.total_cost.detach()
 

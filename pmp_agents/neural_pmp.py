@@ -528,18 +528,18 @@ class NeuralPMP(BaseAlgorithm):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(q̂ [B, N, n], û [B, N, m])``: the plans from ``q0`` (where the plan queries
         evaluate ``f``): the direct plans under ``direct_lqr`` (20 L-BFGS iterations; with
-        ``acting``, the acting plan's iterations and polish), else the acting sweep's
+        ``acting``, the acting plan's iterations, polish and restarts), else the acting sweep's
         extremals with the acting net's minimiser along them."""
         q0 = torch.as_tensor(q0, dtype=torch.float64)
         cfg = self.config
         if cfg.control_mode == "direct_lqr":
             learned = model_problem(self._problem, self.policy.acting_hamiltonian)
-            its, polish = (
-                (cfg.act_direct_iterations, cfg.act_direct_polish)
+            its, polish, starts = (
+                (cfg.act_direct_iterations, cfg.act_direct_polish, cfg.act_direct_restarts)
                 if acting
-                else (_QUERY_ITERATIONS, 0)
+                else (_QUERY_ITERATIONS, 0, 1)
             )
-            states, controls, _ = direct_plan(learned, q0, its, polish)
+            states, controls, _ = direct_plan(learned, q0, its, polish, starts)
             return states[:, :-1], controls
         q_hat, p_hat, _, _ = self.plan_extremal(q0)
         h = self.policy.acting_hamiltonian

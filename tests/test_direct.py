@@ -9,8 +9,8 @@ import torch
 
 from pmp_agents import NeuralPMP
 from pmp_agents.config import PRESETS, NeuralPMPConfig
-from pmp_agents.direct import direct_plan, lqr_gains, model_problem
-from pmp_agents.envs import get_problem
+from pmp_agents.direct import direct_plan, lqr_gains, model_problem, restart_controls
+from pmp_agents.envs import ControlProblem, get_problem
 from pmp_agents.nets import HamiltonianNet
 
 
@@ -59,6 +59,48 @@ def test_the_newton_polish_finishes_a_short_plan(lqr):
     polished = direct_plan(learned, q0, iterations=5, polish_iters=5)[2]
     assert float(((short - exact.cost) / exact.cost).min()) > 1e-3
     torch.testing.assert_close(polished, exact.cost, rtol=1e-5, atol=0)  # RK4 vs exact ZOH
+
+
+class _DoubleWell(ControlProblem):
+    """``ẋ = u``, ``l = 0.01 u²``, ``g = (x² − 1)²``: from ``x0 = 0`` the plan ``u = 0`` is a
+    stationary point (``∇_u J = 0``, ``J = 1``) and either well (``x_N = ±1``) costs about 0."""
+
+    state_dim, control_dim = 1, 1
+    control_low, control_high = (-1.0,), (1.0,)
+    control_weights = (0.01,)
+    default_horizon, default_dt = 2.0, 0.1
+
+    def dynamics(self, q, u):
+        return self.clip_control(u)
+
+    def running_cost(self, q, u):
+        return 0.01 * (self.clip_control(u) ** 2).sum(1)
+
+    def terminal_cost(self, q):
+        return ((q**2 - 1.0) ** 2).sum(1)
+
+    def sample_initial_states(self, n, split="train", rng=None):
+        rng = np.random.default_rng() if rng is None else rng
+        return torch.as_tensor(rng.uniform(-0.5, 0.5, size=(n, 1)))
+
+
+def test_restarts_leave_a_stationary_plan_and_never_raise_the_model_cost():
+    """One start from ``u = 0`` stays on the stationary plan of the double well; fixed random
+    starts reach a well. Each state keeps its lowest ``Ĵ`` (never above the single start's),
+    and its plan does not depend on the batch it is planned in."""
+    problem = _DoubleWell()
+    rest = problem.sample_initial_states(5, "test", np.random.default_rng(1))
+    q0 = torch.cat([torch.zeros(1, 1, dtype=torch.float64), rest])
+    single = direct_plan(problem, q0, iterations=50)[2]
+    states, controls, cost = direct_plan(problem, q0, iterations=50, restarts=3)
+    assert float(single[0]) == pytest.approx(1.0, abs=1e-9) and float(cost[0]) < 0.05
+    assert bool((cost <= single + 1e-12).all())
+    alone = direct_plan(problem, q0[3:4], iterations=50, restarts=3)
+    torch.testing.assert_close(alone[1][0], controls[3], rtol=0, atol=1e-9)
+    starts = restart_controls(problem, 3)
+    assert starts.shape == (2, problem.num_steps, 1)
+    assert float(starts.abs().max()) <= 0.9 and bool((starts[0] != starts[1]).any())
+    torch.testing.assert_close(restart_controls(problem, 3), starts, rtol=0, atol=0)
 
 
 def test_lqr_gains_of_an_exact_linear_model_are_the_riccati_gains(lqr):
@@ -143,6 +185,11 @@ def test_direct_lqr_predicts_from_its_plan_and_survives_save_load(tmp_path):
     loaded = NeuralPMP.load(tmp_path / "m.zip")
     b1, _ = loaded.predict(obs)
     np.testing.assert_allclose(b1, a1, rtol=0, atol=1e-12)
+    assert loaded._controller.restarts == 6  # the default act_direct_restarts
+    one = NeuralPMP.load(tmp_path / "m.zip", act_direct_restarts=1)
+    assert one._controller.restarts == 1 and one.predict(obs)[0].shape == (3, m)
+    with pytest.raises(ValueError, match="act_direct_restarts must be an integer >= 1"):
+        NeuralPMP.load(tmp_path / "m.zip", act_direct_restarts=0)
     sweep = NeuralPMP.load(tmp_path / "m.zip", control_mode="sweep_feedback")
     assert sweep.predict(obs)[1].shape == (3, 1 + steps * (2 * n + n * n))
 
