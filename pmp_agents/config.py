@@ -117,8 +117,8 @@ class NeuralPMPConfig:
         already use the acting planner. On the cart-pole swing-up (``direct_lqr``, seed 1,
         32 test states) one round took J from 0.0994 to 0.0233 and two to 0.0224 (J*
         0.0208), for 2,560 evaluations each; the package gives +6.1 to +7.4 % over seeds
-        0–4 on 200 test states (session 24). On the acrobot the refits raise the validation
-        J and are undone.
+        0–4 on 200 test states with one acting start (session 24). On the acrobot the
+        refits raise the validation J and are undone.
     :param n_validation_states: validation states (test distribution, the learner's own
         seed). None (default): ``min(32, max(8, 2048 // N))`` at ``N`` control steps, so
         that one validation rolls out at most about 2,048 state-steps (32 states up to
@@ -161,7 +161,8 @@ class NeuralPMPConfig:
     :param act_direct_restarts: ``direct_lqr``: starts of each acting plan, ``u = 0`` (the
         box centre) and ``act_direct_restarts − 1`` fixed random control sequences (seeded,
         the same for every state, so a state's plan does not depend on its batch); the plan
-        with the lowest cost on the learned model is kept. Plan time grows in proportion.
+        with the lowest cost on the learned model is kept. Plan time grows with the starts
+        (on the swing-up 6 make ``learn`` 2.1–2.6× longer; counted evaluations unchanged).
         A non-convex problem's plan from one start ends in a local minimum on some states: on
         the cart-pole swing-up (64 validation states, the session-24 models of seeds 0 / 1)
         1 / 4 / 6 starts give +7.1 / +1.2 / +0.4 % and +8.4 / +1.7 / +1.0 % against the oracle.
