@@ -108,7 +108,8 @@ class NeuralPMPConfig:
         otherwise).
     :param refine_rounds: after phase 1's final fit, rounds of: the acting plans (the full
         acting planner: under ``direct_lqr`` ``act_direct_iterations`` L-BFGS iterations
-        and the polish, not the plan queries' 20) from ``plan_queries`` train states,
+        and the polish from ``u = 0`` alone, not the plan queries' 20) from ``plan_queries``
+        train states,
         ``f`` at their nodes (counted, ``plan_queries · N`` at most), and the final fit
         again, validated (counted) and kept only where the validation J is lower
         (:meth:`refine`). The plan queries of phase 1 follow the plans of the model of
@@ -161,8 +162,11 @@ class NeuralPMPConfig:
     :param act_direct_restarts: ``direct_lqr``: starts of each acting plan, ``u = 0`` (the
         box centre) and ``act_direct_restarts − 1`` fixed random control sequences (seeded,
         the same for every state, so a state's plan does not depend on its batch); the plan
-        with the lowest cost on the learned model is kept. Plan time grows with the starts
-        (on the swing-up 6 make ``learn`` 2.1–2.6× longer; counted evaluations unchanged).
+        with the lowest cost on the learned model is kept. Acting only: the plans ``learn``
+        makes (its validations and refine rounds) start from ``u = 0`` alone, so the trained
+        model does not depend on this value (on the swing-up, five seeds trained with 6
+        starts were +1.72 % on average and up to +6.0 %, in 2.7× the time; trained with one
+        and acting with 6, −0.16 %; session 26). Plan time grows with the starts.
         A non-convex problem's plan from one start ends in a local minimum on some states: on
         the cart-pole swing-up (64 validation states, the session-24 models of seeds 0 / 1)
         1 / 4 / 6 starts give +7.1 / +1.2 / +0.4 % and +8.4 / +1.7 / +1.0 % against the oracle.

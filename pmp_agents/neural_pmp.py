@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import io
@@ -442,11 +443,29 @@ class NeuralPMP(BaseAlgorithm):
         return check
 
     # ------------------------------------------------------------------ evaluation
+    @contextlib.contextmanager
+    def _learning_plans(self):
+        """The plans ``learn`` makes itself (the validations' and the refine rounds') start from
+        ``u = 0`` alone; ``predict`` (and a callback's evaluation) keeps
+        ``act_direct_restarts``. On the cart-pole swing-up, five seeds trained so and acting
+        with 6 starts were −0.16 % from the oracle on average; trained with 6 starts, +1.72 %
+        (one seed +6.0 %), in 2.7× the time (session 26)."""
+        ctrl = self._controller
+        if not hasattr(ctrl, "restarts"):
+            yield
+            return
+        kept, ctrl.restarts = ctrl.restarts, 1
+        try:
+            yield
+        finally:
+            ctrl.restarts = kept
+
     def _validation_cost(self) -> float:
         """True-dynamics J on the validation states (counted rollouts)."""
         q0 = self._validation_states
         policy = closed_loop_policy(self, q0.shape[0], self._problem.horizon, self.observe_time)
-        j = float(self._access.rollout(q0, policy=policy).total_cost.mean())
+        with self._learning_plans():
+            j = float(self._access.rollout(q0, policy=policy).total_cost.mean())
         with torch.no_grad():
             q_hat, _ = self.learned_flow(q0)
         self.logger.record("eval/validation_cost", j)
@@ -528,14 +547,15 @@ class NeuralPMP(BaseAlgorithm):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(q̂ [B, N, n], û [B, N, m])``: the plans from ``q0`` (where the plan queries
         evaluate ``f``): the direct plans under ``direct_lqr`` (20 L-BFGS iterations; with
-        ``acting``, the acting plan's iterations, polish and restarts), else the acting sweep's
-        extremals with the acting net's minimiser along them."""
+        ``acting``, the acting plan's iterations and polish, and the controller's starts: one
+        inside :meth:`_learning_plans`), else the acting sweep's extremals with the acting net's
+        minimiser along them."""
         q0 = torch.as_tensor(q0, dtype=torch.float64)
         cfg = self.config
         if cfg.control_mode == "direct_lqr":
             learned = model_problem(self._problem, self.policy.acting_hamiltonian)
             its, polish, starts = (
-                (cfg.act_direct_iterations, cfg.act_direct_polish, cfg.act_direct_restarts)
+                (cfg.act_direct_iterations, cfg.act_direct_polish, self._controller.restarts)
                 if acting
                 else (_QUERY_ITERATIONS, 0, 1)
             )
@@ -701,7 +721,8 @@ class NeuralPMP(BaseAlgorithm):
         callback's "go on" and the kept model's validation J."""
         pick = self._pool[torch.randint(0, self._pool.shape[0], (self.config.plan_queries,))]
         before = self._counts.total
-        q_plan, u_plan = self._plan_nodes(pick, acting=True)
+        with self._learning_plans():
+            q_plan, u_plan = self._plan_nodes(pick, acting=True)
         self.logger.record("train/refine_nodes", float(trainer.data.push_plan(q_plan, u_plan)))
         if not advance_timesteps(self, callback, self._counts.total - before):
             return False, kept_cost

@@ -291,3 +291,39 @@ def test_refine_rounds_count_their_plan_nodes_and_validations_and_never_raise_th
     assert estimates[1] == estimates[0] + 2 * (nodes + one)
     assert estimates[1] >= refined.num_timesteps
     assert refined._validation_cost() <= base._validation_cost() + 1e-12
+
+
+def test_learn_plans_from_one_start_and_predict_with_act_direct_restarts(monkeypatch):
+    """The validations and the refine rounds plan from ``u = 0`` alone, so
+    ``act_direct_restarts`` changes acting only: the same trained weights and counts with 1
+    or 3 starts, and ``predict`` afterwards plans with 3."""
+    import pmp_agents.controllers as controllers
+    import pmp_agents.neural_pmp as neural_pmp
+
+    calls = []
+
+    def recording(learned, q0, iterations, polish_iters=0, restarts=1):
+        calls.append(int(restarts))
+        return direct_plan(learned, q0, iterations, polish_iters, restarts)
+
+    monkeypatch.setattr(controllers, "direct_plan", recording)
+    monkeypatch.setattr(neural_pmp, "direct_plan", recording)
+
+    def make(starts):
+        return NeuralPMP(
+            "LQR-n2", seed=0, control_mode="direct_lqr", forward_iterations=4,
+            warmup_iterations=1, eval_interval=2, backward_iterations=0, plan_queries=4,
+            act_direct_iterations=10, act_direct_polish=3, final_fit_steps=50,
+            refine_rounds=1, act_direct_restarts=starts,
+        )  # fmt: skip
+
+    one, three = make(1).learn(), make(3)
+    calls.clear()
+    three.learn()
+    assert calls and set(calls) == {1}
+    assert three.num_timesteps == one.num_timesteps
+    for name, value in one.policy.state_dict().items():
+        torch.testing.assert_close(three.policy.state_dict()[name], value, rtol=0, atol=0)
+    calls.clear()
+    three.predict(np.zeros((2, 2), dtype=np.float32), episode_start=np.ones(2, dtype=bool))
+    assert calls == [3]
