@@ -152,13 +152,18 @@ class NeuralPMPConfig:
         (0: keep the episode start's plan; costs one solve per re-plan in ``predict``).
         None: :meth:`replan_interval`, 0 up to ``N = 64`` control steps and 5 beyond.
     :param act_direct_iterations: ``direct_lqr``: L-BFGS iterations of the acting plan on
-        the learned model (:mod:`pmp_agents.direct`) at the episode start (the plan queries
-        of phase 1 run 20).
+        the learned model (:mod:`pmp_agents.direct`) at the episode start, before the
+        polish (the plan queries of phase 1 run 20 and no polish). The L-BFGS of the sine
+        parameterisation creeps where the plan's controls sit on the box; the polish's
+        Newton steps do not. On the cart-pole swing-up (session 27; five models acting with
+        6 starts on 64 validation states) 10 iterations and 120 polish steps give +0.403 %
+        against 200 and 60's +0.406 %, in 0.4× the time; five seeds retrained so give
+        −0.08 % on 64 test states, with ``learn`` in 0.61× the time.
     :param act_direct_polish: ``direct_lqr``: Newton iterations of the box-constrained DDP
         (:func:`pmp_agents.envs.ilqr.polish`) on the learned model after those L-BFGS
-        iterations, at most (0: none; the plan queries never polish). On the cart-pole
-        swing-up 60 took the package from J 0.078 / 0.272 to 0.033 / 0.031 (seeds 0 / 1;
-        session 23).
+        iterations, at most; a plan leaves them when it converges (0: none; the plan
+        queries never polish). On the cart-pole swing-up 60 took the package from J 0.078 /
+        0.272 to 0.033 / 0.031 (seeds 0 / 1; session 23).
     :param act_direct_restarts: ``direct_lqr``: starts of each acting plan, ``u = 0`` (the
         box centre) and ``act_direct_restarts − 1`` fixed random control sequences (seeded,
         the same for every state, so a state's plan does not depend on its batch); the plan
@@ -215,8 +220,8 @@ class NeuralPMPConfig:
     act_control_nodes: int = 2
     act_continuation_steps: int = 8
     act_replan_interval: int | None = None
-    act_direct_iterations: int = 200
-    act_direct_polish: int = 60
+    act_direct_iterations: int = 10
+    act_direct_polish: int = 120
     act_direct_restarts: int = 6
     solver: str = "rk4"
     solver_method: str | None = None

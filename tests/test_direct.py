@@ -61,6 +61,20 @@ def test_the_newton_polish_finishes_a_short_plan(lqr):
     torch.testing.assert_close(polished, exact.cost, rtol=1e-5, atol=0)  # RK4 vs exact ZOH
 
 
+@pytest.mark.slow
+def test_the_default_plan_beats_twenty_times_the_lbfgs_where_controls_sit_on_the_box():
+    """The cart-pole swing-up (its true dynamics as the "model"): the optimal controls sit on
+    the force box, where the sine-parameterised L-BFGS creeps. The default acting plan (a
+    short L-BFGS start, then the Newton polish) ends lower than L-BFGS alone with 20× its
+    iterations (session 27: 0.0193 against 0.0534 on this state)."""
+    problem = get_problem("CartPoleSwingUp-cont")
+    q0 = problem.sample_initial_states(1, "test", np.random.default_rng(0))
+    cfg = NeuralPMPConfig()
+    j = direct_plan(problem, q0, cfg.act_direct_iterations, cfg.act_direct_polish)[2]
+    j_lbfgs = direct_plan(problem, q0, 20 * cfg.act_direct_iterations)[2]
+    assert float(j) < 0.5 * float(j_lbfgs)
+
+
 class _DoubleWell(ControlProblem):
     """``ẋ = u``, ``l = 0.01 u²``, ``g = (x² − 1)²``: from ``x0 = 0`` the plan ``u = 0`` is a
     stationary point (``∇_u J = 0``, ``J = 1``) and either well (``x_N = ±1``) costs about 0."""
