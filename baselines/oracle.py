@@ -147,6 +147,14 @@ class OracleResult:
 #:   all 200 converged, within 0.5 % of the best known per state, the minimum over all
 #:   these runs and five models). Default now zero, bang-search and 4 random.
 #:   On the 32 states above the same default gives J 0.019982 (98 s; the 0.02076 was 3.9 % high).
+#:   Session 27 (the first 64 test states of rng 0): a state's J* depends on its batch (the
+#:   random restarts are drawn for the batch). That default gives 0.019844 on the 64 alone
+#:   (181 s), 0.019810 with seed 1, and 0.019981 as the first 64 of the 200-state run; the
+#:   lowest per state over five such runs is 0.019763, every run at KKT points. 10 L-BFGS
+#:   iterations and 120 polish steps give the same J as 300 + 100 (to 1e-11 per state, 51
+#:   s), and with 12 random restarts J 0.019763 (101 s; within 2.5e-5 of that lowest on
+#:   every state; on the 64 validation states of rng 777 0.0197535, the lowest of two runs).
+#:   Default now zero, bang-search and 12 random, 10 iterations and the polish at most 120.
 #: - Acrobot (T=5, 100 steps, |τ| ≤ 5): L-BFGS from u=0, random or const+ stalled at mean
 #:   J ≈ 9.7 after 75 iterations (8 states, zero control 20.0); "pump-feedback"
 #:   (u = 4.5·sign(θ̇2)) only spins link 2 (tip never above 0.14, J ≥ 204). "bang-search"
@@ -184,8 +192,9 @@ ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
     "LQRUnevenProblem": {"inits": ["zero"], "max_iters": 100},
     "LQRNProblem": {"inits": ["zero"], "max_iters": 200},
     "CartPoleSwingUpProblem": {
-        "inits": ["zero", "bang-search", "random", "random", "random", "random"],
-        "max_iters": 300,
+        "inits": ["zero", "bang-search"] + ["random"] * 12,
+        "max_iters": 10,
+        "polish_iters": 120,
     },
     "AcrobotProblem": {"inits": ["bang-search", "bang-search"], "max_iters": 150},
     "Quadrotor2DProblem": {"inits": ["zero", "lqr"], "max_iters": 50},
