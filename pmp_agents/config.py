@@ -157,8 +157,9 @@ class NeuralPMPConfig:
         parameterisation creeps where the plan's controls sit on the box; the polish's
         Newton steps do not. On the cart-pole swing-up (session 27; five models acting with
         6 starts on 64 validation states) 10 iterations and 120 polish steps give +0.403 %
-        against 200 and 60's +0.406 %, in 0.4× the time; five seeds retrained so give
-        −0.08 % on 64 test states, with ``learn`` in 0.61× the time.
+        against 200 and 60's +0.406 %, in 0.4× the time; five seeds retrained so are +0.69
+        to +1.54 % from the best known plans on 64 test states, with ``learn`` in 0.53× the
+        time (seed 0, both codes at once).
     :param act_direct_polish: ``direct_lqr``: Newton iterations of the box-constrained DDP
         (:func:`pmp_agents.envs.ilqr.polish`) on the learned model after those L-BFGS
         iterations, at most; a plan leaves them when it converges (0: none; the plan
