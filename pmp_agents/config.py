@@ -172,7 +172,8 @@ class NeuralPMPConfig:
         makes (its validations and refine rounds) start from ``u = 0`` alone, so the trained
         model does not depend on this value (on the swing-up, five seeds trained with 6
         starts were +1.72 % on average and up to +6.0 %, in 2.7× the time; trained with one
-        and acting with 6, −0.16 %; session 26). Plan time grows with the starts.
+        and acting with 6, −0.16 %; both against a reference found 1 % high in session 27,
+        against which the latter is +0.94 %). Plan time grows with the starts.
         A non-convex problem's plan from one start ends in a local minimum on some states: on
         the cart-pole swing-up (64 validation states, the session-24 models of seeds 0 / 1)
         1 / 4 / 6 starts give +7.1 / +1.2 / +0.4 % and +8.4 / +1.7 / +1.0 % against the oracle.

@@ -448,8 +448,9 @@ class NeuralPMP(BaseAlgorithm):
         """The plans ``learn`` makes itself (the validations' and the refine rounds') start from
         ``u = 0`` alone; ``predict`` (and a callback's evaluation) keeps
         ``act_direct_restarts``. On the cart-pole swing-up, five seeds trained so and acting
-        with 6 starts were −0.16 % from the oracle on average; trained with 6 starts, +1.72 %
-        (one seed +6.0 %), in 2.7× the time (session 26)."""
+        with 6 starts were +0.94 % from the best known plans on average (−0.16 % against the
+        reference of the time, 1 % high); trained with 6 starts, +1.72 % against that reference
+        (one seed +6.0 %), in 2.7× the time (sessions 26–27)."""
         ctrl = self._controller
         if not hasattr(ctrl, "restarts"):
             yield
