@@ -670,7 +670,7 @@ def _batched_lbfgs(
     return z, f, kkt, iters
 
 
-def _polish(problem, q0, controls, cost, kkt, iterations, gtol, verbose) -> int:
+def _polish(problem, q0, controls, cost, kkt, iterations, gtol, verbose, gauss_newton=0) -> int:
     """Newton-polish (:func:`pmp_agents.envs.ilqr.polish`) the rows of ``controls
     [R·B, N, m]`` whose KKT residual is above ``gtol``, in place with ``cost`` and ``kkt``
     where it lowers ``J``. Returns how many rows were polished."""
@@ -678,7 +678,9 @@ def _polish(problem, q0, controls, cost, kkt, iterations, gtol, verbose) -> int:
     if iterations <= 0 or rows.numel() == 0 or problem.state_dim > adjoint.MAX_STATE_DIM:
         return 0
     t0 = time.perf_counter()
-    out = ilqr.polish(problem, q0[rows], controls[rows], iterations, gtol)
+    out = ilqr.polish(
+        problem, q0[rows], controls[rows], iterations, gtol, gauss_newton_iters=gauss_newton
+    )
     lower = out["cost"] < cost[rows]
     keep = rows[lower]
     controls[keep], cost[keep] = out["controls"][lower], out["cost"][lower]
@@ -703,6 +705,7 @@ def solve_oracle(
     gtol: float = 1e-7,
     ftol: float = 1e-12,
     polish_iters: int | None = None,
+    polish_gauss_newton: int = 0,
     verbose: bool = False,
 ) -> OracleResult:
     """Minimise ``J`` over piecewise-constant controls for every state of ``q0``.
@@ -725,6 +728,8 @@ def solve_oracle(
         above ``gtol`` (``J`` never rises; 0: off). Default :data:`POLISH_ITERS`; skipped
         where the problem has more than :data:`~pmp_agents.envs.adjoint.MAX_STATE_DIM`
         states (dense second derivatives).
+    :param polish_gauss_newton: the polish's first this many iterations are Gauss-Newton
+        (``gauss_newton_iters`` of :func:`~pmp_agents.envs.ilqr.polish`; 0: all Newton).
     :param verbose: print progress.
     :return: :class:`OracleResult` with the best controls per state over all restarts.
     """
@@ -778,7 +783,10 @@ def solve_oracle(
     controls_all = obj.controls(z)
     lbfgs_cost = cost.reshape(n_restarts, b).amin(0).clone()
     polish = settings.get("polish_iters", POLISH_ITERS) if polish_iters is None else polish_iters
-    polished = _polish(problem, obj.q0, controls_all, cost, kkt, int(polish), gtol, verbose)
+    polished = _polish(
+        problem, obj.q0, controls_all, cost, kkt, int(polish), gtol, verbose,
+        int(polish_gauss_newton),
+    )  # fmt: skip
     cost = cost.reshape(n_restarts, b)
     kkt = kkt.reshape(n_restarts, b)
     best = cost.argmin(0)
@@ -816,6 +824,7 @@ def solve_oracle(
         "mean_cost": float(total.mean()),
         "objective_evaluations": obj.evals,
         "polish_iters": int(polish),
+        "polish_gauss_newton": int(polish_gauss_newton),
         "lbfgs_mean_cost": float(lbfgs_cost.mean()),
         "polished": polished,
         "gtol": gtol,

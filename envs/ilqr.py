@@ -268,6 +268,7 @@ def polish(
     iterations: int,
     gtol: float = 1e-7,
     second_order: bool = True,
+    gauss_newton_iters: int = 0,
 ) -> dict:
     """Box-constrained iLQR / DDP from ``controls``; ``J`` never increases on any state.
 
@@ -283,6 +284,11 @@ def polish(
     :param iterations: iterations at most.
     :param gtol: KKT residual (∞-norm of the projected gradient in ``u``) to stop at.
     :param second_order: Newton (DDP-like) stage Hessians; False: Gauss-Newton iLQR.
+    :param gauss_newton_iters: with ``second_order``, the first this many iterations are
+        Gauss-Newton (the convex model, so no ``μ`` is raised for an indefinite ``Q_uu``);
+        Newton after them. Far from a minimum, where the dynamics' curvature makes the
+        Newton model indefinite, the Gauss-Newton steps go further; near one, Newton
+        converges where Gauss-Newton crawls (``docs/neural_pmp_generality.md``, session 28).
     :return: dict of ``controls [B, N, m]``, ``states [B, N+1, n]``, ``cost [B]``,
         ``kkt [B]`` (at the returned controls), ``iterations`` (run).
     """
@@ -303,10 +309,9 @@ def polish(
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
             break
-        model = linearise(problem, x[idx], u[idx], second_order)
-        feed, gains, grad_u, failed = riccati(
-            model, u[idx], low, high, mu[idx], project=not second_order
-        )
+        newton = second_order and it >= int(gauss_newton_iters)
+        model = linearise(problem, x[idx], u[idx], newton)
+        feed, gains, grad_u, failed = riccati(model, u[idx], low, high, mu[idx], project=not newton)
         # raise μ on the rows whose Q_uu was indefinite, each until it passes its cap
         retry = failed & (mu[idx] <= _MU_MAX)
         while bool(retry.any()):

@@ -160,7 +160,7 @@ class NeuralPMPConfig:
         against 200 and 60's +0.406 %, in 0.4× the time; five seeds retrained so are +0.69
         to +1.54 % from the best known plans on 64 test states, with ``learn`` in 0.53× the
         time (seed 0, both codes at once).
-    :param act_direct_polish: ``direct_lqr``: Newton iterations of the box-constrained DDP
+    :param act_direct_polish: ``direct_lqr``: iterations of the box-constrained DDP
         (:func:`pmp_agents.envs.ilqr.polish`) on the learned model after those L-BFGS
         iterations, at most; a plan leaves them when it converges (0: none; the plan
         queries never polish). On the cart-pole swing-up 60 took the package from J 0.078 /
@@ -177,6 +177,18 @@ class NeuralPMPConfig:
         A non-convex problem's plan from one start ends in a local minimum on some states: on
         the cart-pole swing-up (64 validation states, the session-24 models of seeds 0 / 1)
         1 / 4 / 6 starts give +7.1 / +1.2 / +0.4 % and +8.4 / +1.7 / +1.0 % against the oracle.
+    :param act_direct_gauss_newton: ``direct_lqr``: the acting plan's first polish
+        iterations that are Gauss-Newton (the convex model), Newton after them
+        (``gauss_newton_iters`` of :func:`pmp_agents.envs.ilqr.polish`). Acting only, like
+        ``act_direct_restarts``: the plans ``learn`` makes polish with Newton from the start.
+        Far from a minimum the Newton model is indefinite and its raised ``μ`` shortens the
+        steps. On the cart-pole swing-up (session 28): seed 0's model acting with 6 starts on
+        32 validation states gives the same J (to 1e-9) in 0.74× the time (both codes at
+        once); with one start on its 25 validation states, 20 first converge every plan
+        (KKT < 1e-7) in 97 iterations at Ĵ 0.020968, where Newton alone is at 0.021130 with 4
+        unconverged after 120. Five seeds trained with it in ``learn``'s plans too were
+        worse on four (+1.2 / +3.0 / +1.7 / +4.1 % against +0.7 / +1.5 / +0.9 / +0.9 % on 64
+        test states) and the same on one (+1.09 %), so ``learn`` keeps Newton (0 there).
     :param solver: ``"rk4"``, ``"odeint"`` or ``"odeint_adjoint"`` for training flows.
     :param solver_method: torchdiffeq method of the ``odeint`` solvers.
     :param substeps: RK4 steps per control interval of training flows.
@@ -225,6 +237,7 @@ class NeuralPMPConfig:
     act_direct_iterations: int = 10
     act_direct_polish: int = 120
     act_direct_restarts: int = 6
+    act_direct_gauss_newton: int = 20
     solver: str = "rk4"
     solver_method: str | None = None
     substeps: int = 1
@@ -305,7 +318,7 @@ class NeuralPMPConfig:
         non_negative = (
             "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",
             "warmup_iterations", "backward_iterations", "hamiltonian_lr_outputs",
-            "act_direct_polish",
+            "act_direct_polish", "act_direct_gauss_newton",
             "act_continuation_steps",
         )  # fmt: skip
         for names, low in ((positive, 1), (non_negative, 0)):

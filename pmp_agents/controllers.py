@@ -420,14 +420,17 @@ class DirectLQR:
     :param iterations: L-BFGS iterations of each plan.
     :param polish: Newton iterations of the box-constrained DDP after them.
     :param restarts: starts of each plan (:func:`~pmp_agents.direct.direct_plan`).
+    :param gauss_newton: the polish's first Gauss-Newton iterations.
     """
 
     def __init__(
-        self, policy, problem, iterations: int, polish: int = 0, restarts: int = 1
-    ) -> None:
+        self, policy, problem, iterations: int, polish: int = 0, restarts: int = 1,
+        gauss_newton: int = 0,
+    ) -> None:  # fmt: skip
         require_learned_dynamics(policy.acting_hamiltonian)
         self.policy, self.problem, self.iterations = policy, problem, int(iterations)
         self.polish, self.restarts = int(polish), int(restarts)
+        self.gauss_newton = int(gauss_newton)
         self.n, self.m = problem.state_dim, problem.control_dim
         self.num_steps = problem.num_steps
 
@@ -444,7 +447,7 @@ class DirectLQR:
         ``t_{k0}``."""
         learned = model_problem(self.problem, self.policy.acting_hamiltonian, k0)
         states, controls, cost = direct_plan(
-            learned, q0, self.iterations, self.polish, self.restarts
+            learned, q0, self.iterations, self.polish, self.restarts, self.gauss_newton
         )
         return states, controls, lqr_gains(learned, states, controls), cost
 
@@ -479,7 +482,7 @@ def make_controller(
     if mode == "direct_lqr":
         return DirectLQR(
             policy, problem, cfg.act_direct_iterations, cfg.act_direct_polish,
-            cfg.act_direct_restarts,
+            cfg.act_direct_restarts, cfg.act_direct_gauss_newton,
         )  # fmt: skip
     midpoint = mode.endswith("_midpoint")
     family = mode[: -len("_midpoint")] if midpoint else mode

@@ -101,6 +101,7 @@ def direct_plan(
     iterations: int,
     polish_iters: int = 0,
     restarts: int = 1,
+    gauss_newton: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Minimise the model's cost over the controls from ``u = 0`` (box centre) and from
     ``restarts − 1`` fixed random controls (:func:`restart_controls`); per state the plan with
@@ -109,9 +110,11 @@ def direct_plan(
     :param learned: a :func:`model_problem`.
     :param q0: start states ``[B, n]``.
     :param iterations: L-BFGS iterations.
-    :param polish_iters: Newton iterations of the box-constrained DDP after them
+    :param polish_iters: iterations of the box-constrained DDP after them
         (:func:`pmp_agents.envs.ilqr.polish`; 0: none).
     :param restarts: starts per state (1: ``u = 0`` alone); the work grows in proportion.
+    :param gauss_newton: the polish's first this many iterations are Gauss-Newton, Newton
+        after them (0: all Newton).
     :return: ``(x̂ [B, N+1, n], û [B, N, m], Ĵ [B])`` (float64, no graph; ``N`` the
         learned problem's steps).
     """
@@ -126,6 +129,7 @@ def direct_plan(
         restarts=["zero"],
         max_iters=int(iterations),
         polish_iters=int(polish_iters),
+        polish_gauss_newton=int(gauss_newton),
         init=init,
     )
     return res.rollout.states.detach(), res.controls.detach(), res.total_cost.detach()

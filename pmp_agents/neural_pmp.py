@@ -446,20 +446,23 @@ class NeuralPMP(BaseAlgorithm):
     @contextlib.contextmanager
     def _learning_plans(self):
         """The plans ``learn`` makes itself (the validations' and the refine rounds') start from
-        ``u = 0`` alone; ``predict`` (and a callback's evaluation) keeps
-        ``act_direct_restarts``. On the cart-pole swing-up, five seeds trained so and acting
-        with 6 starts were +0.94 % from the best known plans on average (−0.16 % against the
-        reference of the time, 1 % high); trained with 6 starts, +1.72 % against that reference
-        (one seed +6.0 %), in 2.7× the time (sessions 26–27)."""
+        ``u = 0`` alone and polish with Newton from the start; ``predict`` (and a callback's
+        evaluation) keeps ``act_direct_restarts`` and ``act_direct_gauss_newton``. On the
+        cart-pole swing-up, five seeds trained so and acting with 6 starts were +0.94 % from
+        the best known plans on average (−0.16 % against the reference of the time, 1 % high);
+        trained with 6 starts, +1.72 % against that reference (one seed +6.0 %), in 2.7× the
+        time (sessions 26–27); trained with the Gauss-Newton steps, +2.23 % against +1.03 %
+        on average (four seeds worse, one the same; session 28)."""
         ctrl = self._controller
         if not hasattr(ctrl, "restarts"):
             yield
             return
-        kept, ctrl.restarts = ctrl.restarts, 1
+        kept = ctrl.restarts, ctrl.gauss_newton
+        ctrl.restarts, ctrl.gauss_newton = 1, 0
         try:
             yield
         finally:
-            ctrl.restarts = kept
+            ctrl.restarts, ctrl.gauss_newton = kept
 
     def _validation_cost(self) -> float:
         """True-dynamics J on the validation states (counted rollouts)."""
@@ -555,12 +558,13 @@ class NeuralPMP(BaseAlgorithm):
         cfg = self.config
         if cfg.control_mode == "direct_lqr":
             learned = model_problem(self._problem, self.policy.acting_hamiltonian)
-            its, polish, starts = (
-                (cfg.act_direct_iterations, cfg.act_direct_polish, self._controller.restarts)
+            ctrl = self._controller
+            its, polish, starts, gauss_newton = (
+                (cfg.act_direct_iterations, cfg.act_direct_polish, ctrl.restarts, ctrl.gauss_newton)
                 if acting
-                else (_QUERY_ITERATIONS, 0, 1)
+                else (_QUERY_ITERATIONS, 0, 1, 0)
             )
-            states, controls, _ = direct_plan(learned, q0, its, polish, starts)
+            states, controls, _ = direct_plan(learned, q0, its, polish, starts, gauss_newton)
             return states[:, :-1], controls
         q_hat, p_hat, _, _ = self.plan_extremal(q0)
         h = self.policy.acting_hamiltonian

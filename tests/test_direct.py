@@ -70,7 +70,10 @@ def test_the_default_plan_beats_twenty_times_the_lbfgs_where_controls_sit_on_the
     problem = get_problem("CartPoleSwingUp-cont")
     q0 = problem.sample_initial_states(1, "test", np.random.default_rng(0))
     cfg = NeuralPMPConfig()
-    j = direct_plan(problem, q0, cfg.act_direct_iterations, cfg.act_direct_polish)[2]
+    j = direct_plan(
+        problem, q0, cfg.act_direct_iterations, cfg.act_direct_polish,
+        gauss_newton=cfg.act_direct_gauss_newton,
+    )[2]  # fmt: skip
     j_lbfgs = direct_plan(problem, q0, 20 * cfg.act_direct_iterations)[2]
     assert float(j) < 0.5 * float(j_lbfgs)
 
@@ -204,6 +207,9 @@ def test_direct_lqr_predicts_from_its_plan_and_survives_save_load(tmp_path):
     assert one._controller.restarts == 1 and one.predict(obs)[0].shape == (3, m)
     with pytest.raises(ValueError, match="act_direct_restarts must be an integer >= 1"):
         NeuralPMP.load(tmp_path / "m.zip", act_direct_restarts=0)
+    assert loaded._controller.gauss_newton == 20  # the default act_direct_gauss_newton
+    with pytest.raises(ValueError, match="act_direct_gauss_newton must be an integer >= 0"):
+        NeuralPMP.load(tmp_path / "m.zip", act_direct_gauss_newton=-1)
     sweep = NeuralPMP.load(tmp_path / "m.zip", control_mode="sweep_feedback")
     assert sweep.predict(obs)[1].shape == (3, 1 + steps * (2 * n + n * n))
 
@@ -308,36 +314,37 @@ def test_refine_rounds_count_their_plan_nodes_and_validations_and_never_raise_th
 
 
 def test_learn_plans_from_one_start_and_predict_with_act_direct_restarts(monkeypatch):
-    """The validations and the refine rounds plan from ``u = 0`` alone, so
-    ``act_direct_restarts`` changes acting only: the same trained weights and counts with 1
-    or 3 starts, and ``predict`` afterwards plans with 3."""
+    """The validations and the refine rounds plan from ``u = 0`` alone and polish with
+    Newton from the start, so ``act_direct_restarts`` and ``act_direct_gauss_newton`` change
+    acting only: the same trained weights and counts with 1 start and no Gauss-Newton steps
+    or 3 starts and 2 of them, and ``predict`` afterwards plans with 3 and 2."""
     import pmp_agents.controllers as controllers
     import pmp_agents.neural_pmp as neural_pmp
 
     calls = []
 
-    def recording(learned, q0, iterations, polish_iters=0, restarts=1):
-        calls.append(int(restarts))
-        return direct_plan(learned, q0, iterations, polish_iters, restarts)
+    def recording(learned, q0, iterations, polish_iters=0, restarts=1, gauss_newton=0):
+        calls.append((int(restarts), int(gauss_newton)))
+        return direct_plan(learned, q0, iterations, polish_iters, restarts, gauss_newton)
 
     monkeypatch.setattr(controllers, "direct_plan", recording)
     monkeypatch.setattr(neural_pmp, "direct_plan", recording)
 
-    def make(starts):
+    def make(starts, gauss_newton):
         return NeuralPMP(
             "LQR-n2", seed=0, control_mode="direct_lqr", forward_iterations=4,
             warmup_iterations=1, eval_interval=2, backward_iterations=0, plan_queries=4,
             act_direct_iterations=10, act_direct_polish=3, final_fit_steps=50,
-            refine_rounds=1, act_direct_restarts=starts,
+            refine_rounds=1, act_direct_restarts=starts, act_direct_gauss_newton=gauss_newton,
         )  # fmt: skip
 
-    one, three = make(1).learn(), make(3)
+    one, three = make(1, 0).learn(), make(3, 2)
     calls.clear()
     three.learn()
-    assert calls and set(calls) == {1}
+    assert calls and set(calls) == {(1, 0)}
     assert three.num_timesteps == one.num_timesteps
     for name, value in one.policy.state_dict().items():
         torch.testing.assert_close(three.policy.state_dict()[name], value, rtol=0, atol=0)
     calls.clear()
     three.predict(np.zeros((2, 2), dtype=np.float32), episode_start=np.ones(2, dtype=bool))
-    assert calls == [3]
+    assert calls == [(3, 2)]

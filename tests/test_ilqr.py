@@ -186,3 +186,38 @@ def test_riccati_flags_an_indefinite_stage_per_row_and_mu_clears_it():
     assert not ilqr.riccati(model, u, low, high, big, project=False)[3].any()
     # with the projection the same model is convex: nothing to flag
     assert not ilqr.riccati(model, u, low, high, small, project=True)[3].any()
+
+
+def test_gauss_newton_first_iterations_are_the_gauss_newton_polish():
+    """``gauss_newton_iters`` at or above ``iterations`` is the Gauss-Newton polish exactly; 0
+    is the Newton polish; in between, J never rises."""
+    problem = get_problem("Pendulum-cont")
+    q0 = _states(problem, 3)
+    u = _random_controls(problem, 3, seed=11, scale=0.5)
+    gn = ilqr.polish(problem, q0, u, 4, second_order=False)
+    first = ilqr.polish(problem, q0, u, 4, gauss_newton_iters=4)
+    torch.testing.assert_close(first["controls"], gn["controls"], rtol=0, atol=0)
+    newton = ilqr.polish(problem, q0, u, 4)
+    torch.testing.assert_close(
+        ilqr.polish(problem, q0, u, 4, gauss_newton_iters=0)["controls"], newton["controls"],
+        rtol=0, atol=0,
+    )  # fmt: skip
+    mixed = ilqr.polish(problem, q0, u, 6, gauss_newton_iters=2)
+    start = rollout(problem, q0, controls=u, compute_eval=False).total_cost
+    assert torch.all(mixed["cost"] <= start)
+
+
+@pytest.mark.slow
+def test_gauss_newton_first_converges_where_newton_alone_does_not():
+    """The swing-up from a 10-iteration L-BFGS plan (the direct planner's start), its true
+    dynamics: Newton's model is indefinite far from a minimum, and after 120 iterations
+    Newton alone is still at KKT 4e-2 on this state (J 0.0350, session 28); 20 Gauss-Newton
+    iterations first converge it (KKT < 1e-7) to a lower J (0.0220) in fewer iterations."""
+    problem = get_problem("CartPoleSwingUp-cont")
+    q0 = _states(problem, 4)[2:3]
+    u = solve_oracle(problem, q0, restarts=["zero"], max_iters=10, polish_iters=0).controls
+    newton = ilqr.polish(problem, q0, u, 120)
+    first = ilqr.polish(problem, q0, u, 120, gauss_newton_iters=20)
+    assert float(first["kkt"].max()) < 1e-7
+    assert first["iterations"] < 120
+    assert float(first["cost"][0]) < float(newton["cost"][0]) - 1e-3
