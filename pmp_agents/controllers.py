@@ -418,9 +418,10 @@ class DirectLQR:
         must be control-affine: :func:`~pmp_agents.direct.model_problem`).
     :param problem: the declared problem (costs, box, grid; never its ``f``).
     :param iterations: L-BFGS iterations of each plan.
-    :param polish: Newton iterations of the box-constrained DDP after them.
+    :param polish: iterations of the box-constrained DDP after them, at most.
     :param restarts: starts of each plan (:func:`~pmp_agents.direct.direct_plan`).
-    :param gauss_newton: the polish's first Gauss-Newton iterations.
+    :param gauss_newton: how many of the polish's first iterations are Gauss-Newton (Newton
+        after them).
     """
 
     def __init__(
