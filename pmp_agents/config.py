@@ -35,9 +35,11 @@ _LONG_REPLAN = 5
 #: as good as 3,000)
 _FINAL_FIT = 10_000
 _FINAL_FIT_PER_ITERATION = 25
-#: ``refine_rounds=None`` under ``direct_lqr`` (session 24: on the cart-pole swing-up, seed 1,
-#: J 0.0994 after phase 1's final fit, 0.0233 after one round, 0.0224 after two)
-_REFINE_DIRECT = 2
+#: ``refine_rounds=None`` under ``direct_lqr``: at most this many rounds (session 24: 2; on the
+#: cart-pole swing-up, seed 1, J 0.0994 after phase 1's final fit, 0.0233 after one round,
+#: 0.0224 after two. Session 29: with the rounds' nodes kept, the lowest validation J of 12
+#: rounds came at round 9 on the swing-up and round 8 on the acrobot, seed 0)
+_REFINE_DIRECT = 12
 
 
 @dataclass(frozen=True)
@@ -106,20 +108,20 @@ class NeuralPMPConfig:
         per phase-1 iteration of the ``learn`` call, at most 10,000 (the default 400
         iterations reach it), in every control mode (v0.9: 10,000 under ``direct_lqr``, 0
         otherwise).
-    :param refine_rounds: after phase 1's final fit, rounds of: the acting plans (the full
-        acting planner: under ``direct_lqr`` ``act_direct_iterations`` L-BFGS iterations
-        and the polish from ``u = 0`` alone, not the plan queries' 20) from ``plan_queries``
-        train states,
-        ``f`` at their nodes (counted, ``plan_queries · N`` at most), and the final fit
-        again, validated (counted) and kept only where the validation J is lower
-        (:meth:`refine`). The plan queries of phase 1 follow the plans of the model of
-        their time; these follow the final model's, which is where the acting goes. None
-        (default): 2 under ``direct_lqr`` and 0 in the other modes, whose plan queries
-        already use the acting planner. On the cart-pole swing-up (``direct_lqr``, seed 1,
-        32 test states) one round took J from 0.0994 to 0.0233 and two to 0.0224 (J*
-        0.0208), for 2,560 evaluations each; the package gives +6.1 to +7.4 % over seeds
-        0–4 on 200 test states with one acting start (session 24). On the acrobot the
-        refits raise the validation J and are undone.
+    :param refine_rounds: after phase 1's final fit, at most this many rounds of: the acting
+        plans (the full acting planner: under ``direct_lqr`` ``act_direct_iterations`` L-BFGS
+        iterations and the polish from ``u = 0`` alone, not the plan queries' 20) from
+        ``plan_queries`` train states, ``f`` at their nodes (counted, ``plan_queries · N`` at
+        most; the local memory keeps every round's nodes), and the final fit again, validated
+        (counted). Each round plans with the latest refit, kept or not; the rounds stop after
+        4 in a row without a lower validation J, and the model with the lowest J is kept
+        (:meth:`refine`). The plan queries of phase 1 follow the plans of the model of their
+        time; these follow the final model's, which is where the acting goes. None (default):
+        12 under ``direct_lqr`` and 0 in the other modes, whose plan queries already use the
+        acting planner. Session 24's 2 rounds, whose nodes the local memory's FIFO dropped
+        again, left the acrobot at J 11.4 (zero control 20); with the nodes kept and 12
+        rounds (session 29, seed 0, 32 validation states) it swings up every state at J
+        0.584 (J* 0.4525), and the cart-pole swing-up goes from +0.73 % to +0.31 %.
     :param n_validation_states: validation states (test distribution, the learner's own
         seed). None (default): ``min(32, max(8, 2048 // N))`` at ``N`` control steps, so
         that one validation rolls out at most about 2,048 state-steps (32 states up to
@@ -279,7 +281,7 @@ class NeuralPMPConfig:
         return min(_FINAL_FIT, _FINAL_FIT_PER_ITERATION * max(int(iterations), 0))
 
     def refine(self) -> int:
-        """Rounds of :attr:`refine_rounds` (None: ``2`` under ``direct_lqr``, else 0)."""
+        """Most rounds of :attr:`refine_rounds` (None: ``12`` under ``direct_lqr``, else 0)."""
         if self.refine_rounds is not None:
             return self.refine_rounds
         return _REFINE_DIRECT if self.control_mode == "direct_lqr" else 0

@@ -76,6 +76,10 @@ class _declared_state_cost:  # noqa: N801 (used like a function)
 #: (fewer than the acting plan's: 20 gave data along the swing on ``CartPoleSwingUp-cont``,
 #: ``docs/neural_pmp_generality.md``, session 20)
 _QUERY_ITERATIONS = 20
+#: refine rounds in a row without a lower validation J that end them (session 29, seed 0, 12
+#: rounds: 2 would have stopped at round 5 on the cart-pole swing-up and round 6 on the
+#: acrobot, 3 at rounds 6 and 11, 4 at neither, whose lowest J came at rounds 9 and 8)
+_REFINE_PATIENCE = 4
 
 
 def _is_acting(name: str) -> bool:
@@ -679,10 +683,7 @@ class NeuralPMP(BaseAlgorithm):
         if done > 0 and steps > 0 and trainer.data.structured:
             go_on, kept_cost = self._final_fit(trainer.data, steps, kept_cost, callback)
             keep_going = keep_going and go_on
-            for _ in range(self._refine_rounds()):
-                if not keep_going:
-                    break
-                keep_going, kept_cost = self._refine_round(trainer, steps, kept_cost, callback)
+            keep_going = keep_going and self._refine(trainer.data, steps, kept_cost, callback)
         if budget_ended and self._iterations["forward"] <= cfg.warmup_iterations:
             self._warn_warmup_not_done(
                 budget, self.num_timesteps - steps_at_start,
@@ -718,20 +719,46 @@ class NeuralPMP(BaseAlgorithm):
         go_on = advance_timesteps(self, callback, self._counts.total - before)
         return go_on, (j if chosen else kept_cost)
 
-    def _refine_round(
-        self, trainer, steps: int, kept_cost: float | None, callback
-    ) -> tuple[bool, float | None]:
-        """One round of ``refine_rounds``: ``f`` at the nodes of the acting plans from
-        ``plan_queries`` train states (counted), then :meth:`_final_fit`. Return the
-        callback's "go on" and the kept model's validation J."""
-        pick = self._pool[torch.randint(0, self._pool.shape[0], (self.config.plan_queries,))]
-        before = self._counts.total
-        with self._learning_plans():
-            q_plan, u_plan = self._plan_nodes(pick, acting=True)
-        self.logger.record("train/refine_nodes", float(trainer.data.push_plan(q_plan, u_plan)))
-        if not advance_timesteps(self, callback, self._counts.total - before):
-            return False, kept_cost
-        return self._final_fit(trainer.data, steps, kept_cost, callback)
+    def _refine(self, data, steps: int, kept_cost: float | None, callback) -> bool:
+        """The refine rounds (at most :meth:`_refine_rounds`). Each queries ``f`` at the nodes
+        of the acting plans from ``plan_queries`` train states (counted), which the local
+        memory keeps for good, and fits again (:meth:`TupleData.final_fit`). With
+        ``keep_best`` (``kept_cost``: the kept model's validation J) each refit is validated
+        (counted); the rounds stop after ``_REFINE_PATIENCE`` in a row without a lower J, and
+        the model with the lowest J is loaded at the end. Each round plans with the latest
+        refit, kept or not: its plans go where that model is wrong, and the next fit learns
+        it there. Return the callback's "go on"."""
+        h = self.policy.hamiltonian
+        best, misses = copy.deepcopy(h.state_dict()), 0
+        for _ in range(self._refine_rounds()):
+            pick = self._pool[torch.randint(0, self._pool.shape[0], (self.config.plan_queries,))]
+            before = self._counts.total
+            with self._learning_plans():
+                q_plan, u_plan = self._plan_nodes(pick, acting=True)
+            stored = data.push_plan(q_plan, u_plan, keep=True)
+            self.logger.record("train/refine_nodes", float(stored))
+            if not advance_timesteps(self, callback, self._counts.total - before):
+                return False
+            self.logger.record("train/loss_final_fit", data.final_fit(h, steps))
+            if kept_cost is None:  # no keep_best: the last refit stays
+                continue
+            before = self._counts.total
+            j = self._validation_cost()
+            go_on = advance_timesteps(self, callback, self._counts.total - before)
+            lower = math.isfinite(j) and j < kept_cost
+            if lower:
+                best, kept_cost, misses = copy.deepcopy(h.state_dict()), j, 0
+            else:
+                misses += 1
+                if not math.isfinite(j):  # plan the next round from a finite model
+                    h.load_state_dict(best)
+            self.logger.record("train/refine_kept", float(lower))
+            if not go_on or misses >= _REFINE_PATIENCE:
+                h.load_state_dict(best)
+                return go_on
+        if kept_cost is not None:
+            h.load_state_dict(best)
+        return True
 
     def _final_check(self) -> bool:
         """Whether phase 1 ends with the final fit's validation (one more counted rollout)."""

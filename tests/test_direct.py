@@ -278,8 +278,8 @@ def test_final_fit_is_kept_only_if_it_lowers_the_validation_cost(monkeypatch):
     assert off._forward_estimate(4) == kept._forward_estimate(4)  # no final validation
 
 
-def test_refine_rounds_default_to_two_under_direct_lqr_and_zero_elsewhere():
-    assert NeuralPMPConfig(control_mode="direct_lqr").refine() == 2
+def test_refine_rounds_default_to_twelve_under_direct_lqr_and_zero_elsewhere():
+    assert NeuralPMPConfig(control_mode="direct_lqr").refine() == 12
     assert NeuralPMPConfig().refine() == 0
     assert NeuralPMPConfig(refine_rounds=3).refine() == 3
     assert NeuralPMPConfig(control_mode="direct_lqr", refine_rounds=0).refine() == 0
@@ -311,6 +311,64 @@ def test_refine_rounds_count_their_plan_nodes_and_validations_and_never_raise_th
     assert estimates[1] == estimates[0] + 2 * (nodes + one)
     assert estimates[1] >= refined.num_timesteps
     assert refined._validation_cost() <= base._validation_cost() + 1e-12
+
+
+def test_refine_rounds_plan_from_the_latest_refit_keep_their_nodes_and_stop_after_misses(
+    monkeypatch,
+):
+    """Each round plans with the previous round's refit whether or not its validation J was
+    lower, the local memory keeps every node (none of its rows is dropped, even when full),
+    the rounds stop after ``_REFINE_PATIENCE`` in a row without a lower J, and the model with
+    the lowest J is loaded at the end."""
+    from stable_baselines3.common.callbacks import CallbackList
+
+    from pmp_agents.neural_pmp import _REFINE_PATIENCE as patience
+
+    model = NeuralPMP(
+        "LQR-n2", seed=0, control_mode="direct_lqr", forward_iterations=4,
+        warmup_iterations=1, eval_interval=2, backward_iterations=0, plan_queries=4,
+        act_direct_iterations=10, act_direct_polish=3, final_fit_steps=50, refine_rounds=0,
+    ).learn()  # fmt: skip
+    model.config = model.config.replace(refine_rounds=patience + 4)
+    h, data = model.policy.hamiltonian, model._forward.data
+    data.local.capacity = len(data.local)  # full: a FIFO push would drop its oldest rows
+    before = {c: data.local.column(c).clone() for c in ("q", "u", "f")}
+
+    def snapshot():
+        return {k: v.clone() for k, v in h.state_dict().items()}
+
+    validated, planned, stored = [], [], []
+    costs = iter([3.0, 1.0] + [1.5] * patience + [0.5])  # against the kept 2.5: miss, lower, misses
+
+    def validation():
+        validated.append(snapshot())
+        return next(costs)
+
+    plan_nodes, push_plan = model._plan_nodes, data.push_plan
+    monkeypatch.setattr(model, "_validation_cost", validation)
+    monkeypatch.setattr(
+        model,
+        "_plan_nodes",
+        lambda q0, acting=False: planned.append(snapshot()) or plan_nodes(q0, acting),
+    )
+    monkeypatch.setattr(
+        data, "push_plan", lambda q, u, keep=False: stored.append(keep) or push_plan(q, u, keep)
+    )
+    callback = CallbackList([])
+    callback.init_callback(model)
+    assert model._refine(data, 20, 2.5, callback)
+
+    rounds = 2 + patience  # stopped after `patience` misses in a row
+    assert len(validated) == rounds and stored == [True] * rounds
+    for k in range(1, rounds):  # round k + 1 planned with round k's refit, kept or not
+        for name, value in validated[k - 1].items():
+            torch.testing.assert_close(planned[k][name], value, rtol=0, atol=0)
+    for name, value in validated[1].items():  # the lowest J's model is loaded
+        torch.testing.assert_close(h.state_dict()[name], value, rtol=0, atol=0)
+    rows = len(before["q"])
+    assert len(data.local) == rows + rounds * 4 * model._problem.num_steps
+    for c, value in before.items():
+        torch.testing.assert_close(data.local.column(c)[:rows], value, rtol=0, atol=0)
 
 
 def test_learn_plans_from_one_start_and_predict_with_act_direct_restarts(monkeypatch):

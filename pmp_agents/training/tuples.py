@@ -161,10 +161,13 @@ class TupleData:
         l_val = self.access.running_cost(qq, uu).detach()
         return self.local.push(q=qq, u=uu, f=f, l=l_val, anchor=anchor)
 
-    def push_plan(self, q: torch.Tensor, u: torch.Tensor) -> int:
+    def push_plan(self, q: torch.Tensor, u: torch.Tensor, keep: bool = False) -> int:
         """Query ``f`` at planned nodes ``q [B, K, n]`` with their planned controls
         ``u [B, K, m]`` into the local memory (1 evaluation per node); nodes that are
-        non-finite or beyond ``_PLAN_BOUND`` q scales are skipped. Return the number stored."""
+        non-finite or beyond ``_PLAN_BOUND`` q scales are skipped. With ``keep`` the memory
+        grows by the rows stored, so that none of its rows is dropped (the refine rounds:
+        their nodes are where the acting went, and a FIFO that forgets them lets the next
+        plan return there). Return the number stored."""
         q, u = q.detach().reshape(-1, q.shape[-1]), u.detach().reshape(-1, u.shape[-1])
         h = self.policy.hamiltonian
         ok = torch.isfinite(q).all(-1) & torch.isfinite(u).all(-1)
@@ -175,6 +178,8 @@ class TupleData:
         f = self.access.dynamics(q, u)
         l_val = self.access.running_cost(q, u).detach()
         anchor = torch.full((q.shape[0],), _PLAN_ROW, dtype=q.dtype)
+        if keep:
+            self.local.capacity = max(self.local.capacity, len(self.local) + q.shape[0])
         return self.local.push(q=q, u=u, f=f, l=l_val, anchor=anchor)
 
     # ------------------------------------------------------------------ losses
