@@ -121,7 +121,9 @@ class NeuralPMPConfig:
         acting planner. Session 24's 2 rounds, whose nodes the local memory's FIFO dropped
         again, left the acrobot at J 11.4 (zero control 20); with the nodes kept and 12
         rounds (session 29, seed 0, 32 validation states) it swings up every state at J
-        0.584 (J* 0.4525), and the cart-pole swing-up goes from +0.73 % to +0.31 %.
+        0.584 (J* 0.4525), and the cart-pole swing-up goes from +0.73 % to +0.31 %. Seeds
+        0–3 on 32 test states: the acrobot +25 / +42 / +21 / +194 % (seed 3 stopped at
+        round 6), the swing-up +0.22 / +0.49 / +0.27 / +0.21 % (was +0.95 % on average).
     :param n_validation_states: validation states (test distribution, the learner's own
         seed). None (default): ``min(32, max(8, 2048 // N))`` at ``N`` control steps, so
         that one validation rolls out at most about 2,048 state-steps (32 states up to
