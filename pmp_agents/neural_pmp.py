@@ -738,6 +738,8 @@ class NeuralPMP(BaseAlgorithm):
             stored = data.push_plan(q_plan, u_plan, keep=True)
             self.logger.record("train/refine_nodes", float(stored))
             if not advance_timesteps(self, callback, self._counts.total - before):
+                if kept_cost is not None:  # stopped by a callback: the lowest J so far
+                    h.load_state_dict(best)
                 return False
             self.logger.record("train/loss_final_fit", data.final_fit(h, steps))
             if kept_cost is None:  # no keep_best: the last refit stays

@@ -319,8 +319,8 @@ def test_refine_rounds_plan_from_the_latest_refit_keep_their_nodes_and_stop_afte
     """Each round plans with the previous round's refit whether or not its validation J was
     lower, the local memory keeps every node (none of its rows is dropped, even when full),
     the rounds stop after ``_REFINE_PATIENCE`` in a row without a lower J, and the model with
-    the lowest J is loaded at the end."""
-    from stable_baselines3.common.callbacks import CallbackList
+    the lowest J is loaded at the end, also when a callback stops them."""
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
     from pmp_agents.neural_pmp import _REFINE_PATIENCE as patience
 
@@ -369,6 +369,22 @@ def test_refine_rounds_plan_from_the_latest_refit_keep_their_nodes_and_stop_afte
     assert len(data.local) == rows + rounds * 4 * model._problem.num_steps
     for c, value in before.items():
         torch.testing.assert_close(data.local.column(c)[:rows], value, rtol=0, atol=0)
+
+    class StopAfter(BaseCallback):
+        def __init__(self, calls: int) -> None:
+            super().__init__()
+            self.calls = calls
+
+        def _on_step(self) -> bool:
+            return self.n_calls <= self.calls
+
+    start = snapshot()
+    costs = iter([9.0])  # round 1's refit is worse than the kept 2.5
+    stop = StopAfter(4 * model._problem.num_steps)  # round 2's plan stops it
+    stop.init_callback(model)
+    assert not model._refine(data, 20, 2.5, stop)
+    for name, value in start.items():  # the kept model, not round 1's refit
+        torch.testing.assert_close(h.state_dict()[name], value, rtol=0, atol=0)
 
 
 def test_learn_plans_from_one_start_and_predict_with_act_direct_restarts(monkeypatch):
