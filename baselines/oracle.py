@@ -209,7 +209,7 @@ MAX_BACKTRACKS = 6
 MAX_STEP_Z = 1.0
 #: a state stops after this many consecutive iterations without progress
 STALL_ITERS = 6
-#: Newton iterations of the polish after L-BFGS, at most: rows whose KKT residual is above
+#: iterations of the polish after L-BFGS, at most: rows whose KKT residual is above
 #: gtol, each stopping at its own convergence (53 and 70 were needed on the acrobot and the
 #: quadrotor, session 23)
 POLISH_ITERS = 100
@@ -687,7 +687,8 @@ def _polish(problem, q0, controls, cost, kkt, iterations, gtol, verbose, gauss_n
     kkt[keep] = out["kkt"][lower]
     if verbose:
         print(
-            f"  oracle polish: {rows.numel()} rows, {out['iterations']} Newton iterations, "
+            f"  oracle polish: {rows.numel()} rows, {out['iterations']} iterations "
+            f"({min(gauss_newton, out['iterations'])} Gauss-Newton), "
             f"{int(lower.sum())} lowered, max KKT {float(kkt.max()):.2e}, "
             f"{time.perf_counter() - t0:.1f} s"
         )
@@ -723,7 +724,7 @@ def solve_oracle(
         (KKT residual) is below this.
     :param ftol: ... or when ``STALL_ITERS`` iterations in a row lower its ``J`` by less
         than this (relative) or find no acceptable step.
-    :param polish_iters: after L-BFGS, Newton iterations of the box-constrained DDP of
+    :param polish_iters: after L-BFGS, iterations of the box-constrained DDP of
         :func:`pmp_agents.envs.ilqr.polish` on every restart whose KKT residual is still
         above ``gtol`` (``J`` never rises; 0: off). Default :data:`POLISH_ITERS`; skipped
         where the problem has more than :data:`~pmp_agents.envs.adjoint.MAX_STATE_DIM`
