@@ -108,6 +108,7 @@ class SystemAccess:
         self.control_high = tuple(float(v) for v in np.asarray(problem.control_high).reshape(-1))
         cw = problem.control_weights
         self.control_weights = None if cw is None else tuple(float(r) for r in cw)
+        self.angle_dims = tuple(int(i) for i in getattr(problem, "angle_dims", ()))
         self.horizon = float(problem.horizon)
         self.dt = float(problem.dt)
         self.substeps = int(problem.substeps)

@@ -69,6 +69,7 @@ class AcrobotProblem(ScalarFormProblem):
     control_low = (-5.0,)
     control_high = (5.0,)
     control_weights = (0.01,)
+    angle_dims = (0, 1)
     default_horizon = 5.0
     default_dt = 0.05
     default_substeps = 2

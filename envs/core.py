@@ -36,8 +36,8 @@ class ControlProblem:
     """Base class of a finite-horizon, box-constrained optimal control problem.
 
     Subclasses set the class attributes ``state_dim``, ``control_dim``, ``control_low``,
-    ``control_high`` (and optionally ``control_weights``, ``default_horizon``,
-    ``default_dt``, ``default_substeps``) and implement :meth:`dynamics`,
+    ``control_high`` (and optionally ``control_weights``, ``angle_dims``,
+    ``default_horizon``, ``default_dt``, ``default_substeps``) and implement :meth:`dynamics`,
     :meth:`running_cost`, :meth:`terminal_cost` and :meth:`sample_initial_states`.
 
     :param horizon: final time ``T`` (time units of the problem). Default ``default_horizon``.
@@ -60,6 +60,10 @@ class ControlProblem:
     control_high: ClassVar[Sequence[float]]
     #: diagonal ``R`` when ``f`` is control-affine and ``l = l0(q) + Σ R_i u_i²``, else None
     control_weights: ClassVar[Sequence[float] | None] = None
+    #: indices of the state coordinates that are angles, ``f(q + 2π eᵢ, u) = f(q, u)`` for
+    #: each: NeuralPMP's control-affine model sees them as ``(sin qᵢ, cos qᵢ)`` (a swing that
+    #: winds a joint once more meets a model already trained there); ``()``: none
+    angle_dims: ClassVar[tuple[int, ...]] = ()
     default_horizon: ClassVar[float] = 1.0
     default_dt: ClassVar[float] = 0.05
     default_substeps: ClassVar[int] = 4

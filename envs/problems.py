@@ -150,6 +150,7 @@ class PendulumProblem(ScalarFormProblem):
     control_low = (-2.0,)
     control_high = (2.0,)
     control_weights = (1.0,)
+    angle_dims = (0,)
     default_substeps = 2
     render_env_id = "Pendulum-v1"
 
@@ -193,6 +194,7 @@ class CartPoleProblem(ScalarFormProblem):
     control_low = (-1.0,)
     control_high = (1.0,)
     control_weights = (0.5,)
+    angle_dims = (2,)
     default_substeps = 3
     render_env_id = "CartPole-v1"
 

@@ -70,6 +70,7 @@ class Quadrotor2DProblem(ScalarFormProblem):
     control_low = (-0.5 * 9.81, -0.5 * 9.81)
     control_high = (0.5 * 9.81, 0.5 * 9.81)
     control_weights = (0.1, 0.1)
+    angle_dims = (2,)
     default_horizon = 3.0
     default_dt = 0.05
     default_substeps = 3

@@ -154,7 +154,8 @@ def _activation_second_derivative(act: nn.Module, a: torch.Tensor, z: torch.Tens
 def _jacobian_pass(seq: nn.Sequential, x: torch.Tensor, in_scale: torch.Tensor):
     """Run an :func:`mlp` up to its last linear layer with forward-mode Jacobians.
 
-    The net's input is ``x``, with ``∂x/∂y = diag(in_scale)`` for the caller's variable ``y``.
+    The net's input is ``x``, with ``∂x/∂y = diag(in_scale)`` (``in_scale [d]``) or
+    ``∂x/∂y = in_scale`` (``[B, d_x, d]``, one Jacobian per row) for the caller's ``y``.
 
     :return: ``(linears, d1, d2, jac_pre, z, jac_z)``: the linear layers; ``act'`` and
         ``act''`` of each hidden layer ``[B, H_l]``; ``∂a_l/∂y`` of each hidden
@@ -169,14 +170,17 @@ def _jacobian_pass(seq: nn.Sequential, x: torch.Tensor, in_scale: torch.Tensor):
     z, jac_z = x, None
     for lin, act in zip(linears[:-1], acts):
         pre = torch.nn.functional.linear(z, lin.weight, lin.bias)
-        jac = lin.weight * in_scale if jac_z is None else lin.weight @ jac_z
+        if jac_z is not None:
+            jac = lin.weight @ jac_z
+        else:
+            jac = lin.weight * in_scale if in_scale.ndim == 1 else lin.weight @ in_scale
         z = act(pre)
         d1.append(_activation_derivative(act, pre, z))
         d2.append(_activation_second_derivative(act, pre, z))
         jac_pre.append(jac)
         jac_z = d1[-1][..., None] * jac
     if jac_z is None:  # no hidden layer
-        jac_z = torch.diag(in_scale).expand(x.shape[0], -1, -1)
+        jac_z = torch.diag(in_scale).expand(x.shape[0], -1, -1) if in_scale.ndim == 1 else in_scale
     return linears, d1, d2, jac_pre, z, jac_z
 
 
@@ -421,6 +425,11 @@ class ControlAffineHamiltonianNet(_Scaled):
     :param declared_cost: take ``l₀(q)`` from the problem's declared running cost (the
         user's own formula, free under SPEC §8) instead of learning it: the net then has
         no ``l₀`` head and needs :meth:`attach_running_cost` before use.
+    :param angle_dims: coordinates that are angles (``f`` is 2π-periodic in each, as the
+        problem declares in :attr:`~pmp_agents.envs.ControlProblem.angle_dims`): the MLP
+        sees ``(sin qᵢ, cos qᵢ)`` in place of the normalised ``qᵢ`` and the linear skip
+        leaves them out, so ``a``, ``B`` (and a learned ``l₀``) are 2π-periodic in them and
+        a swing that winds a joint once more meets a model already trained there.
     """
 
     def __init__(
@@ -434,15 +443,23 @@ class ControlAffineHamiltonianNet(_Scaled):
         control_high: Sequence[float] = (1.0,),
         linear_skip: bool = False,
         declared_cost: bool = False,
+        angle_dims: Sequence[int] = (),
     ) -> None:
         super().__init__(state_dim)
         n, m = state_dim, control_dim
         self.control_dim = m
         self.declared_cost = bool(declared_cost)
         self._declared_l0: Callable[[torch.Tensor], torch.Tensor] | None = None
+        angles = sorted({int(i) for i in angle_dims})
+        if any(i < 0 or i >= n for i in angles) or len(angles) != len(list(angle_dims)):
+            raise ValueError(
+                f"angle_dims must be distinct state indices in [0, {n}); received "
+                f"{list(angle_dims)}."
+            )
+        self.angle_dims = tuple(angles)
         # one MLP of q with heads a(q) [n], B(q) [n·m] and (unless declared) l₀(q) [1]
         width = n + n * m + (0 if self.declared_cost else 1)
-        self.body = mlp(n, hidden, width, activation)
+        self.body = mlp(n + len(angles), hidden, width, activation)
         self.skip = nn.Linear(n, width) if linear_skip else None
         if self.skip is not None:
             # starts at zero; its input is scaled by ``skip_scale`` (the algorithm sets it to
@@ -489,13 +506,74 @@ class ControlAffineHamiltonianNet(_Scaled):
         l0 = self._l0(q) if self.declared_cost else out[:, n_out] * self.cost_scale
         return a, b_mat, l0
 
+    def _angle_index(self, q: torch.Tensor) -> torch.Tensor:
+        return torch.as_tensor(self.angle_dims, dtype=torch.long, device=q.device)
+
+    def _features(self, q: torch.Tensor) -> torch.Tensor:
+        """The MLP's input ``[B, n + k]``: ``(q − q_shift)/q_scale`` with each of the ``k``
+        angles ``qᵢ`` replaced by ``sin qᵢ`` and ``cos qᵢ`` appended."""
+        x = (q - self.q_shift) / self.q_scale
+        if not self.angle_dims:
+            return x
+        idx = self._angle_index(q)
+        qa = q.index_select(1, idx)
+        return torch.cat([x.index_copy(1, idx, torch.sin(qa)), torch.cos(qa)], 1)
+
+    def _features_jacobian(self, q: torch.Tensor) -> torch.Tensor:
+        """``∂features/∂q``: ``[n]`` (diagonal) without angles, else ``[B, n + k, n]``."""
+        inv = (1.0 / self.q_scale).to(q.dtype)
+        if not self.angle_dims:
+            return inv
+        n, idx = self.state_dim, self._angle_index(q)
+        qa = q.index_select(1, idx)
+        diag = inv.expand(q.shape[0], n).index_copy(1, idx, torch.cos(qa))
+        rows = torch.zeros(q.shape[0], len(self.angle_dims), n, dtype=q.dtype, device=q.device)
+        rows[:, torch.arange(len(self.angle_dims)), idx] = -torch.sin(qa)
+        return torch.cat([torch.diag_embed(diag), rows], 1)
+
+    def _features_vjp(self, g: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """The cotangent ``g [B, n + k]`` of the features pulled back to ``q [B, n]``."""
+        n = self.state_dim
+        gq = g[:, :n] / self.q_scale
+        if not self.angle_dims:
+            return gq
+        idx = self._angle_index(q)
+        qa = q.index_select(1, idx)
+        ga = g.index_select(1, idx) * torch.cos(qa) - g[:, n:] * torch.sin(qa)
+        return gq.index_copy(1, idx, ga)
+
+    def _features_curvature(self, g: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """``Σ_c g_c ∇²features_c [B, n, n]`` (diagonal, non-zero on the angles only)."""
+        n = self.state_dim
+        out = torch.zeros(q.shape[0], n, n, dtype=q.dtype, device=q.device)
+        if self.angle_dims:
+            idx = self._angle_index(q)
+            qa = q.index_select(1, idx)
+            out[:, idx, idx] = -g.index_select(1, idx) * torch.sin(qa) - g[:, n:] * torch.cos(qa)
+        return out
+
+    def _skip_weight(self) -> torch.Tensor:
+        """``W / s [width, n]`` of the linear skip, zero on the angles (they stay periodic)."""
+        w = self.skip.weight / self.skip_scale
+        if self.angle_dims:
+            w = w.index_fill(1, self._angle_index(w), 0.0)
+        return w
+
     def _skip_term(self, q: torch.Tensor) -> torch.Tensor:
         """The linear path ``W (q − q_shift)/s + c`` of ``linear_skip`` (``[B, width]``)."""
         skip = self.skip
+        if self.angle_dims:
+            return nn.functional.linear(q - self.q_shift, self._skip_weight(), skip.bias)
         return nn.functional.linear((q - self.q_shift) / self.skip_scale, skip.weight, skip.bias)
 
+    def _skip_pullback(self, co: torch.Tensor) -> torch.Tensor:
+        """The cotangent ``co [B, width]`` of the skip's output pulled back to ``q``."""
+        if self.angle_dims:
+            return co @ self._skip_weight()
+        return (co @ self.skip.weight) / self.skip_scale
+
     def _body_out(self, q: torch.Tensor) -> torch.Tensor:
-        out = self.body((q - self.q_shift) / self.q_scale)
+        out = self.body(self._features(q))
         if self.skip is not None:
             out = out + self._skip_term(q)
         return out
@@ -554,8 +632,7 @@ class ControlAffineHamiltonianNet(_Scaled):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(∂h/∂q [B, n], ∂h/∂p [B, n], u [B, m])``: :meth:`gradients` and the
         :meth:`control` that the same pass computes."""
-        x = (q - self.q_shift) / self.q_scale
-        linears, derivs, z = _hidden_pass(self.body, x)
+        linears, derivs, z = _hidden_pass(self.body, self._features(q))
         out = torch.nn.functional.linear(z, linears[-1].weight, linears[-1].bias)
         if self.skip is not None:
             out = out + self._skip_term(q)
@@ -564,9 +641,9 @@ class ControlAffineHamiltonianNet(_Scaled):
         u = self._control(b)
         h_p = a + torch.einsum("bnm,bm->bn", b_mat, u)
         co = self._cotangent(p, u)
-        g = _pull_back(linears, derivs, co @ linears[-1].weight) / self.q_scale
+        g = self._features_vjp(_pull_back(linears, derivs, co @ linears[-1].weight), q)
         if self.skip is not None:
-            g = g + (co @ self.skip.weight) / self.skip_scale
+            g = g + self._skip_pullback(co)
         if self.declared_cost:
             g = g + self._l0_grad(q)
         return g, h_p, u
@@ -588,9 +665,8 @@ class ControlAffineHamiltonianNet(_Scaled):
         """
         n, m = self.state_dim, self.control_dim
         dtype = q.dtype
-        x = (q - self.q_shift) / self.q_scale
-        in_scale = (1.0 / self.q_scale).to(dtype)
-        linears, d1, d2, jac_pre, z, jac_z = _jacobian_pass(self.body, x, in_scale)
+        x, in_jac = self._features(q), self._features_jacobian(q).to(dtype)
+        linears, d1, d2, jac_pre, z, jac_z = _jacobian_pass(self.body, x, in_jac)
         w_last = linears[-1].weight
         out = torch.nn.functional.linear(z, w_last, linears[-1].bias)
         if self.skip is not None:
@@ -608,16 +684,19 @@ class ControlAffineHamiltonianNet(_Scaled):
         c_mat = torch.einsum("bi,ijh->bjh", p, w_b) @ jac_z  # ∂b/∂q [B, m, n]
         u_mat = torch.einsum("bj,ijh->bih", u, w_b) @ jac_z  # [B, n, n]
         if self.skip is not None:
-            w_s = self.skip.weight / self.skip_scale  # [k, n]
+            w_s = self._skip_weight()  # [k, n]
             s_b = w_s[n : n + n * m].reshape(n, m, n) * self.input_scale[:, None, None]
             jac_a = jac_a + w_s[:n] * self.drift_scale[:, None]
             c_mat = c_mat + torch.einsum("bi,ijk->bjk", p, s_b)
             u_mat = u_mat + torch.einsum("bj,ijk->bik", u, s_b)
         co = self._cotangent(p, u)  # the heads' curvature is taken with p, u held fixed
-        h_q = _pull_back(linears, d1, co @ w_last) / self.q_scale
+        g_x = _pull_back(linears, d1, co @ w_last)
+        h_q = self._features_vjp(g_x, q)
         if self.skip is not None:
             h_q = h_q + co @ w_s
         h_qq = _weighted_hessian(linears, d1, d2, jac_pre, co, n)
+        if self.angle_dims:
+            h_qq = h_qq + self._features_curvature(g_x, q)
         if self.declared_cost:
             l0_grad, l0_hess = _autograd_grad_hess(self._l0, q)
             h_q, h_qq = h_q + l0_grad, h_qq + l0_hess

@@ -355,7 +355,11 @@ class NeuralPMP(BaseAlgorithm):
             arch["hamiltonian_hidden"] = (32, 32)
             arch["hamiltonian_linear_skip"] = True
             arch["hamiltonian_declared_cost"] = True
+            # a zip saved before angle_dims existed loads with none (load sets it to [])
+            angles = getattr(self, "_angle_dims", None)
+            arch["hamiltonian_angle_dims"] = list(pb.angle_dims) if angles is None else angles
         arch.update(self.policy_kwargs)
+        self._angle_dims = list(arch.get("hamiltonian_angle_dims", []))
         self.policy = self.policy_class(
             self.observation_space, self.action_space, self.lr_schedule, state_dim=n, **arch
         )
@@ -973,7 +977,10 @@ class NeuralPMP(BaseAlgorithm):
         """
         if isinstance(env, str):
             env = gym.make(env)
-        saved = validate_zip(path).get("problem_spec")
+        data = validate_zip(path)
+        saved = data.get("problem_spec")
+        if "_angle_dims" not in data:  # saved before the model saw angles
+            kwargs["_angle_dims"] = []
         if env is not None and isinstance(saved, dict):
             check_compatible(saved, problem_spec(problem_of_env(env, "NeuralPMP")))
         fields = {f.name for f in dataclasses.fields(NeuralPMPConfig)}

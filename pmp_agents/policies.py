@@ -69,6 +69,7 @@ _ARCH_KEYS = (
     "hamiltonian_structure",
     "hamiltonian_linear_skip",
     "hamiltonian_declared_cost",
+    "hamiltonian_angle_dims",
 )
 
 #: valid ``hamiltonian_structure`` values
@@ -112,6 +113,8 @@ class HamiltonianPolicy(BasePolicy):
         path of ``q`` (see :class:`~pmp_agents.nets.ControlAffineHamiltonianNet`).
     :param hamiltonian_declared_cost: the control-affine ``h_θ``/``h_λ`` take ``l₀(q)``
         from the declared running cost (:meth:`attach_running_cost`) instead of learning it.
+    :param hamiltonian_angle_dims: state indices the control-affine ``h_θ``/``h_λ`` see
+        as angles (``sin``, ``cos``; see :class:`~pmp_agents.nets.ControlAffineHamiltonianNet`).
     :param control_weights: the problem's declared ``R`` (length ``m``, all > 0).
     """
 
@@ -132,6 +135,7 @@ class HamiltonianPolicy(BasePolicy):
         hamiltonian_structure: str = "mlp",
         hamiltonian_linear_skip: bool = False,
         hamiltonian_declared_cost: bool = False,
+        hamiltonian_angle_dims: Sequence[int] = (),
         control_weights: Sequence[float] | None = None,
         **unused: Any,
     ) -> None:
@@ -164,6 +168,7 @@ class HamiltonianPolicy(BasePolicy):
                 n, m, hamiltonian_hidden, activation, control_weights, low, high,
                 linear_skip=hamiltonian_linear_skip,
                 declared_cost=hamiltonian_declared_cost,
+                angle_dims=hamiltonian_angle_dims,
             )  # fmt: skip
 
         self.hamiltonian = make_h()
@@ -195,6 +200,7 @@ class HamiltonianPolicy(BasePolicy):
             "hamiltonian_structure": hamiltonian_structure,
             "hamiltonian_linear_skip": bool(hamiltonian_linear_skip),
             "hamiltonian_declared_cost": bool(hamiltonian_declared_cost),
+            "hamiltonian_angle_dims": [int(i) for i in hamiltonian_angle_dims],
             "control_weights": list(control_weights),
         }
         # set by the algorithm: the acting Hamiltonian (False -> h_θ, True -> h_λ)

@@ -278,3 +278,25 @@ def test_env_benchmark_script_runs(capsys):
     for res in out["envs"].values():
         assert res["steps_per_s"] > 0 and res["batched"]["forward_s"] > 0
     assert "Pendulum-v1" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_declared_angles_are_periodic_coordinates_of_f(env_id):
+    """``angle_dims`` is a promise the model relies on: ``f(q ± 2π eᵢ, u) = f(q, u)``
+    on the test split (and nothing is declared that is not an angle of the pinned ids)."""
+    pb = ENV_IDS[env_id]()
+    expected = {
+        "Pendulum-cont": (0,), "CartPole-cont": (2,), "CartPoleSwingUp-cont": (2,),
+        "Acrobot-cont": (0, 1), "Quadrotor2D-cont": (2,),
+    }  # fmt: skip
+    assert tuple(pb.angle_dims) == expected.get(env_id, ())
+    q = pb.sample_initial_states(16, "test", np.random.default_rng(0)).double()
+    q = q + torch.randn(q.shape, generator=torch.Generator().manual_seed(1), dtype=q.dtype)
+    low, high = (torch.as_tensor(v, dtype=q.dtype) for v in (pb.control_low, pb.control_high))
+    u = low + (high - low) * torch.rand(16, pb.control_dim, dtype=q.dtype)
+    f = pb.dynamics(q, u)
+    for i in pb.angle_dims:
+        for turns in (1, -2):
+            shifted = q.clone()
+            shifted[:, i] += 2 * torch.pi * turns
+            assert torch.allclose(pb.dynamics(shifted, u), f, rtol=1e-10, atol=1e-10)

@@ -114,6 +114,24 @@ def _nets_with_closed_forms():
             linear_skip=True,
         ).double(),
     ]
+    # angles: (sin, cos) features, their own Jacobian and curvature in the closed forms
+    angled = [
+        ControlAffineHamiltonianNet(
+            4, 1, (16, 16), control_weights=(0.5,), control_low=(-1.0,), control_high=(1.0,),
+            linear_skip=True, angle_dims=(0, 2),
+        ).double(),
+        ControlAffineHamiltonianNet(
+            3, 2, (16,), control_weights=(0.5, 2.0), control_low=(-1.0, -2.0),
+            control_high=(1.0, 0.5), linear_skip=True, declared_cost=True, angle_dims=(1,),
+        ).double(),
+    ]  # fmt: skip
+    angled[1].attach_running_cost(lambda q: q[:, 1].cos() * q[:, 0] + q[:, 2].pow(2))
+    with torch.no_grad():
+        for net in angled:
+            net.skip.weight.normal_()
+            net.skip.bias.normal_()
+            net.skip_scale.uniform_(0.1, 1.0)
+    nets = angled + nets
     declared = ControlAffineHamiltonianNet(
         3, 2, (16,), control_weights=(0.5, 2.0), control_low=(-1.0, -2.0),
         control_high=(1.0, 0.5), linear_skip=True, declared_cost=True,
@@ -167,6 +185,26 @@ def test_closed_form_hessians_equal_autograd():
             u = net.control(q, p)
             at_edge = (u == net.control_low) | (u == net.control_high)
             assert bool(at_edge.any()) and not bool(at_edge.all())  # both branches tested
+
+
+def test_angle_dims_make_the_learned_dynamics_periodic_and_are_validated():
+    """With ``angle_dims`` the learned ``a(q)``, ``B(q)`` (and a learned ``l₀``) repeat after
+    2π in each declared angle, skip path included, and not in the other coordinates."""
+    net = _nets_with_closed_forms()[0]  # angle_dims (0, 2), learned l₀, skip with weights
+    q, p = 3 * torch.randn(9, 4), torch.randn(9, 4)
+    a, b = net.dynamics_parts(q)
+    for i in (0, 2):
+        shift = torch.zeros(4)
+        shift[i] = 2 * torch.pi * (1 if i == 0 else -3)
+        a2, b2 = net.dynamics_parts(q + shift)
+        assert torch.allclose(a, a2, atol=1e-12) and torch.allclose(b, b2, atol=1e-12)
+        assert torch.allclose(net(q, p), net(q + shift, p), atol=1e-12)
+    a3, _ = net.dynamics_parts(q + torch.tensor([0.0, 2 * torch.pi, 0.0, 0.0]))
+    assert not torch.allclose(a, a3, atol=1e-6)
+    assert net.body[0].in_features == 4 + 2
+    for bad in ((4,), (1, 1), (-1,)):
+        with pytest.raises(ValueError, match="angle_dims must be distinct state indices"):
+            ControlAffineHamiltonianNet(4, 1, (8,), angle_dims=bad)
 
 
 def test_running_cost_of_the_nets_own_control_is_fused_with_the_same_numbers():

@@ -196,6 +196,31 @@ def test_load_of_an_older_format_fails_with_a_clear_message(model, tmp_path, ver
         NeuralPMP.load(old)
 
 
+def test_a_zip_saved_before_angle_dims_loads_with_the_nets_it_was_saved_with(tmp_path):
+    """Pendulum declares θ an angle, so new models see (sin θ, cos θ); a zip saved before
+    ``angle_dims`` existed (no ``_angle_dims`` entry) rebuilds the plain-θ nets it holds."""
+    new = NeuralPMP("Pendulum-cont", **TINY)
+    assert new.policy.hamiltonian.angle_dims == (0,) and new._angle_dims == [0]
+    plain = NeuralPMP("Pendulum-cont", policy_kwargs={"hamiltonian_angle_dims": []}, **TINY)
+    path, old = tmp_path / "plain.zip", tmp_path / "old.zip"
+    plain.save(path)
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(old, "w") as dst:
+        for item in src.infolist():
+            raw = src.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(raw)
+                del data["_angle_dims"]
+                data["policy_kwargs"] = {}
+                raw = json.dumps(data).encode()
+            dst.writestr(item, raw)
+    loaded = NeuralPMP.load(old)
+    assert loaded.policy.hamiltonian.angle_dims == ()
+    q0 = new.problem.sample_initial_states(3, "test", np.random.default_rng(0))
+    obs = q0.numpy().astype(np.float32)
+    assert np.array_equal(loaded.predict(obs)[0], plain.predict(obs)[0])
+    assert NeuralPMP.load(path).policy.hamiltonian.angle_dims == ()
+
+
 def test_sweep_plan_converges_on_the_trained_model(model):
     """The default acting really uses the sweep (not its fallback): finite predicted cost,
     nonzero gains, the plan starts at the observed state."""
