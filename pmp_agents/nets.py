@@ -528,7 +528,7 @@ class ControlAffineHamiltonianNet(_Scaled):
         qa = q.index_select(1, idx)
         diag = inv.expand(q.shape[0], n).index_copy(1, idx, torch.cos(qa))
         rows = torch.zeros(q.shape[0], len(self.angle_dims), n, dtype=q.dtype, device=q.device)
-        rows[:, torch.arange(len(self.angle_dims)), idx] = -torch.sin(qa)
+        rows[:, torch.arange(len(self.angle_dims), device=q.device), idx] = -torch.sin(qa)
         return torch.cat([torch.diag_embed(diag), rows], 1)
 
     def _features_vjp(self, g: torch.Tensor, q: torch.Tensor) -> torch.Tensor:

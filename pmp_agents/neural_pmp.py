@@ -359,6 +359,10 @@ class NeuralPMP(BaseAlgorithm):
             angles = getattr(self, "_angle_dims", None)
             arch["hamiltonian_angle_dims"] = list(pb.angle_dims) if angles is None else angles
         arch.update(self.policy_kwargs)
+        if arch["hamiltonian_structure"] == "mlp" and "hamiltonian_angle_dims" not in (
+            self.policy_kwargs
+        ):  # the plain MLP h_θ(q, p) sees q as it is
+            arch.pop("hamiltonian_angle_dims", None)
         self._angle_dims = list(arch.get("hamiltonian_angle_dims", []))
         self.policy = self.policy_class(
             self.observation_space, self.action_space, self.lr_schedule, state_dim=n, **arch

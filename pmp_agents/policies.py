@@ -158,6 +158,12 @@ class HamiltonianPolicy(BasePolicy):
                 "problem with quadratic control cost): its u* = clip(−½ R⁻¹ B̂ᵀp) comes from "
                 "the learned model."
             )
+        if hamiltonian_structure == "mlp" and len(hamiltonian_angle_dims) > 0:
+            raise ValueError(
+                f"hamiltonian_angle_dims={list(hamiltonian_angle_dims)} needs the control-affine "
+                "h_θ (hamiltonian_structure='control_affine'); the plain MLP h_θ(q, p) sees q "
+                "as it is. To fix, drop hamiltonian_angle_dims or use the control-affine h_θ."
+            )
         low = action_space.low.astype(float).tolist()
         high = action_space.high.astype(float).tolist()
 

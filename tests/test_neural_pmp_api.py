@@ -219,6 +219,14 @@ def test_a_zip_saved_before_angle_dims_loads_with_the_nets_it_was_saved_with(tmp
     obs = q0.numpy().astype(np.float32)
     assert np.array_equal(loaded.predict(obs)[0], plain.predict(obs)[0])
     assert NeuralPMP.load(path).policy.hamiltonian.angle_dims == ()
+    mlp = NeuralPMP("Pendulum-cont", policy_kwargs={"hamiltonian_structure": "mlp"}, **TINY)
+    assert mlp._angle_dims == [] and not hasattr(mlp.policy.hamiltonian, "angle_dims")
+    with pytest.raises(ValueError, match="needs the control-affine h_θ"):
+        NeuralPMP(
+            "Pendulum-cont",
+            policy_kwargs={"hamiltonian_structure": "mlp", "hamiltonian_angle_dims": [0]},
+            **TINY,
+        )
 
 
 def test_sweep_plan_converges_on_the_trained_model(model):
