@@ -357,7 +357,8 @@ class NeuralPMP(BaseAlgorithm):
             arch["hamiltonian_declared_cost"] = True
             # a zip saved before angle_dims existed loads with none (load sets it to [])
             angles = getattr(self, "_angle_dims", None)
-            arch["hamiltonian_angle_dims"] = list(pb.angle_dims) if angles is None else angles
+            declared = list(getattr(pb, "angle_dims", ()))
+            arch["hamiltonian_angle_dims"] = declared if angles is None else angles
         arch.update(self.policy_kwargs)
         if arch["hamiltonian_structure"] == "mlp" and "hamiltonian_angle_dims" not in (
             self.policy_kwargs

@@ -232,7 +232,9 @@ RECORDED = {
     # controls re-recorded for v0.6: the held control is the mean of u* at 2 nodes; all
     # re-recorded for v0.7: plan_queries=32 by default (f queried along the planned extremals)
     # re-recorded for v0.10: the final fit (here 150 steps) and its counted validation
-    "ours": (-5.170165164239835, 556.507178715392, 7968, [-1.28037822247, -1.42379021645]),
+    # re-recorded for session 30: Pendulum declares θ an angle, h_θ sees (sin θ, cos θ)
+    # (with policy_kwargs={"hamiltonian_angle_dims": []} the v0.10 numbers come back exactly)
+    "ours": (-5.391842741040134, 556.2529016133725, 7968, [-0.26979896426, -0.27525478601]),
     "paper": (-16.803199572455306, 613.6872272978458, 4304, [-0.01600826532, -0.01650056988]),
 }
 
