@@ -457,6 +457,8 @@ class ControlAffineHamiltonianNet(_Scaled):
                 f"{list(angle_dims)}."
             )
         self.angle_dims = tuple(angles)
+        # not saved (state_dict unchanged); moves with the net, so no tensor per call
+        self.register_buffer("_angles", torch.tensor(angles, dtype=torch.long), persistent=False)
         # one MLP of q with heads a(q) [n], B(q) [n·m] and (unless declared) l₀(q) [1]
         width = n + n * m + (0 if self.declared_cost else 1)
         self.body = mlp(n + len(angles), hidden, width, activation)
@@ -507,7 +509,7 @@ class ControlAffineHamiltonianNet(_Scaled):
         return a, b_mat, l0
 
     def _angle_index(self, q: torch.Tensor) -> torch.Tensor:
-        return torch.as_tensor(self.angle_dims, dtype=torch.long, device=q.device)
+        return self._angles if self._angles.device == q.device else self._angles.to(q.device)
 
     def _features(self, q: torch.Tensor) -> torch.Tensor:
         """The MLP's input ``[B, n + k]``: ``(q − q_shift)/q_scale`` with each of the ``k``
