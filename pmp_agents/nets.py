@@ -509,7 +509,7 @@ class ControlAffineHamiltonianNet(_Scaled):
         return a, b_mat, l0
 
     def _angle_index(self, q: torch.Tensor) -> torch.Tensor:
-        return self._angles if self._angles.device == q.device else self._angles.to(q.device)
+        return self._angles.to(q.device)  # the buffer itself where q is on its device
 
     def _features(self, q: torch.Tensor) -> torch.Tensor:
         """The MLP's input ``[B, n + k]``: ``(q − q_shift)/q_scale`` with each of the ``k``
