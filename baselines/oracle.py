@@ -373,27 +373,33 @@ BANG_SEARCH_SAMPLES = 2048
 
 
 def _bang_bang_search(
-    problem: ControlProblem, q0: torch.Tensor, segments: int, rng: np.random.Generator
+    problem: ControlProblem,
+    q0: torch.Tensor,
+    segments: int,
+    rng: np.random.Generator,
+    samples: int = BANG_SEARCH_SAMPLES,
+    shared: bool = False,
 ) -> torch.Tensor:
-    """The best of :data:`BANG_SEARCH_SAMPLES` random bang-bang schedules per state.
+    """The best of ``samples`` random bang-bang schedules per state.
 
     The horizon is cut into ``segments`` equal pieces (by control index); on each piece
     every control component is ``0.9·low`` or ``0.9·high`` of the box (relative to its
-    centre), drawn at random from ``rng``. All schedules of all states are rolled out as one
-    batch without gradients (cheap: the batch size barely changes the cost of a rollout),
-    and the cheapest ``J`` per state is kept. A global, if coarse, guess for swing-ups,
-    where L-BFGS from zero control stalls in the hanging basin.
+    centre), drawn at random from ``rng`` (with ``shared``, one set of ``samples`` schedules
+    for all states, so a state's guess does not depend on the batch it comes in). All
+    schedules of all states are rolled out as one batch without gradients (cheap: the batch
+    size barely changes the cost of a rollout), and the cheapest ``J`` per state is kept. A
+    global, if coarse, guess for swing-ups, where L-BFGS from zero control stalls in the
+    hanging basin.
     """
     if segments < 1:
         raise ValueError(f"'bang-search-<segments>' needs segments >= 1; received {segments}.")
     low, high = _box(problem)
     centre, half = 0.5 * (low + high), 0.5 * (high - low)
     b, n_steps, m = q0.shape[0], problem.num_steps, problem.control_dim
-    k = BANG_SEARCH_SAMPLES
-    signs = torch.as_tensor(rng.choice([-1.0, 1.0], size=(b * k, segments, m)))
+    k = int(samples)
+    signs = torch.as_tensor(rng.choice([-1.0, 1.0], size=(1 if shared else b, k, segments, m)))
     piece = torch.div(torch.arange(n_steps) * segments, n_steps, rounding_mode="floor")
-    u = centre + 0.9 * half * signs[:, piece]  # [B·K, N, m]
-    u = u.reshape(b, k, n_steps, m)
+    u = (centre + 0.9 * half * signs[:, :, piece]).expand(b, k, n_steps, m)  # [B, K, N, m]
     best = []
     chunk = max(1, 16384 // k)  # states per rollout: bounds the memory of the stored states
     with torch.no_grad():

@@ -174,25 +174,43 @@ class NeuralPMPConfig:
         the same for every state, so a state's plan does not depend on its batch); the plan
         with the lowest cost on the learned model is kept. Acting only: the plans ``learn``
         makes (its validations and refine rounds) start from ``u = 0`` alone, so the trained
-        model does not depend on this value (on the swing-up, five seeds trained with 6
+        model does not depend on this value, except under ``refine_search``, whose final
+        fit and rounds validate with the acting planner (on the swing-up, five seeds trained with 6
         starts were +1.72 % on average and up to +6.0 %, in 2.7× the time; trained with one
         and acting with 6, −0.16 %; both against a reference found 1 % high in session 27,
         against which the latter is +0.94 %). Plan time grows with the starts.
         A non-convex problem's plan from one start ends in a local minimum on some states: on
         the cart-pole swing-up (64 validation states, the session-24 models of seeds 0 / 1)
         1 / 4 / 6 starts give +7.1 / +1.2 / +0.4 % and +8.4 / +1.7 / +1.0 % against the oracle.
+    :param act_direct_search: ``direct_lqr``: bang-bang schedules of the acting plan's search
+        start (:func:`~pmp_agents.direct.search_controls`: per state the cheapest of them on
+        the learned model, one more start beside the others; 0: none). Acting only, like
+        ``act_direct_restarts`` (with its exception). It finds swings the random starts miss
+        (the acrobot's plans that wind the elbow), so it pays only on a model that is right
+        along them: see ``refine_search``. Measured in sessions 32–33
+        (``docs/neural_pmp_generality.md``).
+    :param refine_search: ``direct_lqr``: bang-bang schedules of the refine rounds' search
+        (0: none). Each round then also rolls out the true system (counted) from
+        ``plan_queries`` more train states along two control sequences per state, the
+        cheapest on the model of ``refine_search`` schedules and the 20-iteration plan on the
+        model started there, and queries ``f`` at the true rollouts' nodes (counted, kept like
+        the plan nodes): data along the swings the search finds, wherever the model puts
+        them. Per round ``2 · plan_queries · N`` rollout steps and ``2 · plan_queries · N``
+        node queries more. With it the final fit and the rounds validate with the acting
+        planner (``act_direct_*``, the kept phase-1 model once more, counted), not from
+        ``u = 0`` alone.
     :param act_direct_gauss_newton: ``direct_lqr``: the acting plan's first polish
         iterations that are Gauss-Newton (the convex model), Newton after them
         (``gauss_newton_iters`` of :func:`pmp_agents.envs.ilqr.polish`). Acting only, like
-        ``act_direct_restarts``: the plans ``learn`` makes polish with Newton from the start.
-        Far from a minimum the Newton model is indefinite and its raised ``μ`` shortens the
-        steps. On the cart-pole swing-up (session 28): seed 0's model acting with 6 starts on
-        32 validation states gives the same J (to 1e-9) in 0.74× the time (both codes at
-        once); with one start on its 25 validation states, 20 first converge every plan
-        (KKT < 1e-7) in 97 iterations at Ĵ 0.020968, where Newton alone is at 0.021130 with 4
-        unconverged after 120. Five seeds trained with it in ``learn``'s plans too were
-        worse on four (+1.2 / +3.0 / +1.7 / +4.1 % against +0.7 / +1.5 / +0.9 / +0.9 % on 64
-        test states) and the same on one (+1.09 %), so ``learn`` keeps Newton (0 there).
+        ``act_direct_restarts`` (with its exception): the plans ``learn`` makes polish with Newton
+        from the start. Far from a minimum the Newton model is indefinite and its raised ``μ``
+        shortens the steps. On the cart-pole swing-up (session 28): seed 0's model acting with 6
+        starts on 32 validation states gives the same J (to 1e-9) in 0.74× the time (both codes at
+        once); with one start on its 25 validation states, 20 first converge every plan (KKT < 1e-7)
+        in 97 iterations at Ĵ 0.020968, where Newton alone is at 0.021130 with 4 unconverged after
+        120. Five seeds trained with it in ``learn``'s plans too were worse on four (+1.2 / +3.0 /
+        +1.7 / +4.1 % against +0.7 / +1.5 / +0.9 / +0.9 % on 64 test states) and the same on one
+        (+1.09 %), so ``learn`` keeps Newton (0 there).
     :param solver: ``"rk4"``, ``"odeint"`` or ``"odeint_adjoint"`` for training flows.
     :param solver_method: torchdiffeq method of the ``odeint`` solvers.
     :param substeps: RK4 steps per control interval of training flows.
@@ -242,6 +260,8 @@ class NeuralPMPConfig:
     act_direct_polish: int = 120
     act_direct_restarts: int = 6
     act_direct_gauss_newton: int = 20
+    act_direct_search: int = 0
+    refine_search: int = 0
     solver: str = "rk4"
     solver_method: str | None = None
     substeps: int = 1
@@ -322,7 +342,7 @@ class NeuralPMPConfig:
         non_negative = (
             "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",
             "warmup_iterations", "backward_iterations", "hamiltonian_lr_outputs",
-            "act_direct_polish", "act_direct_gauss_newton",
+            "act_direct_polish", "act_direct_gauss_newton", "act_direct_search", "refine_search",
             "act_continuation_steps",
         )  # fmt: skip
         for names, low in ((positive, 1), (non_negative, 0)):

@@ -422,16 +422,17 @@ class DirectLQR:
     :param restarts: starts of each plan (:func:`~pmp_agents.direct.direct_plan`).
     :param gauss_newton: how many of the polish's first iterations are Gauss-Newton (Newton
         after them).
+    :param search: bang-bang schedules of each plan's search start (0: none).
     """
 
     def __init__(
         self, policy, problem, iterations: int, polish: int = 0, restarts: int = 1,
-        gauss_newton: int = 0,
+        gauss_newton: int = 0, search: int = 0,
     ) -> None:  # fmt: skip
         require_learned_dynamics(policy.acting_hamiltonian)
         self.policy, self.problem, self.iterations = policy, problem, int(iterations)
         self.polish, self.restarts = int(polish), int(restarts)
-        self.gauss_newton = int(gauss_newton)
+        self.gauss_newton, self.search = int(gauss_newton), int(search)
         self.n, self.m = problem.state_dim, problem.control_dim
         self.num_steps = problem.num_steps
 
@@ -448,8 +449,9 @@ class DirectLQR:
         ``t_{k0}``."""
         learned = model_problem(self.problem, self.policy.acting_hamiltonian, k0)
         states, controls, cost = direct_plan(
-            learned, q0, self.iterations, self.polish, self.restarts, self.gauss_newton
-        )
+            learned, q0, self.iterations, self.polish, self.restarts, self.gauss_newton,
+            self.search,
+        )  # fmt: skip
         return states, controls, lqr_gains(learned, states, controls), cost
 
     def start(self, q0: torch.Tensor, k0: int, deterministic: bool) -> torch.Tensor:
@@ -483,7 +485,7 @@ def make_controller(
     if mode == "direct_lqr":
         return DirectLQR(
             policy, problem, cfg.act_direct_iterations, cfg.act_direct_polish,
-            cfg.act_direct_restarts, cfg.act_direct_gauss_newton,
+            cfg.act_direct_restarts, cfg.act_direct_gauss_newton, cfg.act_direct_search,
         )  # fmt: skip
     midpoint = mode.endswith("_midpoint")
     family = mode[: -len("_midpoint")] if midpoint else mode

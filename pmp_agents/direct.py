@@ -95,6 +95,23 @@ def restart_controls(learned: ControlProblem, restarts: int) -> torch.Tensor:
     return 0.5 * (low + high) + 0.5 * (high - low) * x
 
 
+#: pieces of the search start's bang-bang schedules (at most one per control step)
+_SEARCH_SEGMENTS = 20
+
+
+def search_controls(learned: ControlProblem, q0: torch.Tensor, samples: int) -> torch.Tensor:
+    """The search start of :func:`direct_plan`: per state ``[B, N, m]`` the cheapest on the
+    model of ``samples`` fixed random bang-bang schedules (``min(20, N)`` equal pieces, each
+    control at 0.9 of the box on each piece; one seeded set for every state and call). A
+    global, coarse guess for the swings and winds the random starts' local minima miss; it
+    costs ``samples`` model rollouts per state and no evaluation of the true ``f``."""
+    from pmp_agents.baselines.oracle import _bang_bang_search  # the oracle imports the envs
+
+    rng = np.random.default_rng(_RESTART_SEED)
+    segments = min(_SEARCH_SEGMENTS, learned.num_steps)
+    return _bang_bang_search(learned, q0, segments, rng, samples=int(samples), shared=True)
+
+
 def direct_plan(
     learned: ControlProblem,
     q0: torch.Tensor,
@@ -102,10 +119,12 @@ def direct_plan(
     polish_iters: int = 0,
     restarts: int = 1,
     gauss_newton: int = 0,
+    search: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Minimise the model's cost over the controls from ``u = 0`` (box centre) and from
-    ``restarts − 1`` fixed random controls (:func:`restart_controls`); per state the plan with
-    the lowest ``Ĵ`` is kept.
+    """Minimise the model's cost over the controls from ``u = 0`` (box centre), from
+    ``restarts − 1`` fixed random controls (:func:`restart_controls`) and, with ``search``,
+    from the best of ``search`` bang-bang schedules on the model (:func:`search_controls`);
+    per state the plan with the lowest ``Ĵ`` is kept.
 
     :param learned: a :func:`model_problem`.
     :param q0: start states ``[B, n]``.
@@ -115,14 +134,18 @@ def direct_plan(
     :param restarts: starts per state (1: ``u = 0`` alone); the work grows in proportion.
     :param gauss_newton: the polish's first this many iterations are Gauss-Newton, Newton
         after them (0: all Newton).
+    :param search: bang-bang schedules of the search start (0: no search start).
     :return: ``(x̂ [B, N+1, n], û [B, N, m], Ĵ [B])`` (float64, no graph; ``N`` the
         learned problem's steps).
     """
     from pmp_agents.baselines.oracle import solve_oracle  # the oracle imports the envs
 
-    init = None
+    starts = []
     if int(restarts) > 1:
-        init = restart_controls(learned, restarts)[:, None].expand(-1, q0.shape[0], -1, -1)
+        starts.append(restart_controls(learned, restarts)[:, None].expand(-1, q0.shape[0], -1, -1))
+    if int(search) > 0:
+        starts.append(search_controls(learned, q0, search)[None])
+    init = torch.cat(starts, 0) if starts else None
     res = solve_oracle(
         learned,
         q0,

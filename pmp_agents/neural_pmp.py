@@ -37,7 +37,7 @@ from pmp_agents._sb3_common import (
 )
 from pmp_agents.config import CONTROL_MODES, PRESETS, NeuralPMPConfig, make_config
 from pmp_agents.controllers import make_controller
-from pmp_agents.direct import direct_plan, model_problem
+from pmp_agents.direct import direct_plan, model_problem, search_controls
 from pmp_agents.envs import ENV_IDS, ControlProblem, resolve_problem
 from pmp_agents.envs.access import AccessCounts, SystemAccess
 from pmp_agents.evaluation import closed_loop_policy
@@ -460,7 +460,9 @@ class NeuralPMP(BaseAlgorithm):
     def _learning_plans(self):
         """The plans ``learn`` makes itself (the validations' and the refine rounds') start from
         ``u = 0`` alone and polish with Newton from the start; ``predict`` (and a callback's
-        evaluation) keeps ``act_direct_restarts`` and ``act_direct_gauss_newton``. On the
+        evaluation) keeps ``act_direct_restarts`` and ``act_direct_gauss_newton``, and so do
+        the final fit's and the refine rounds' validations under ``refine_search``
+        (:meth:`_acting_validation`). On the
         cart-pole swing-up, five seeds trained so and acting with 6 starts were +0.94 % from
         the best known plans on average (−0.16 % against the reference of the time, 1 % high);
         trained with 6 starts, +1.72 % against that reference (one seed +6.0 %), in 2.7× the
@@ -470,18 +472,19 @@ class NeuralPMP(BaseAlgorithm):
         if not hasattr(ctrl, "restarts"):
             yield
             return
-        kept = ctrl.restarts, ctrl.gauss_newton
-        ctrl.restarts, ctrl.gauss_newton = 1, 0
+        kept = ctrl.restarts, ctrl.gauss_newton, ctrl.search
+        ctrl.restarts, ctrl.gauss_newton, ctrl.search = 1, 0, 0
         try:
             yield
         finally:
-            ctrl.restarts, ctrl.gauss_newton = kept
+            ctrl.restarts, ctrl.gauss_newton, ctrl.search = kept
 
-    def _validation_cost(self) -> float:
-        """True-dynamics J on the validation states (counted rollouts)."""
+    def _validation_cost(self, acting: bool = False) -> float:
+        """True-dynamics J on the validation states (counted rollouts), planned as ``learn``
+        plans (:meth:`_learning_plans`) or with ``acting`` as ``predict`` does."""
         q0 = self._validation_states
         policy = closed_loop_policy(self, q0.shape[0], self._problem.horizon, self.observe_time)
-        with self._learning_plans():
+        with contextlib.nullcontext() if acting else self._learning_plans():
             j = float(self._access.rollout(q0, policy=policy).total_cost.mean())
         with torch.no_grad():
             q_hat, _ = self.learned_flow(q0)
@@ -572,12 +575,17 @@ class NeuralPMP(BaseAlgorithm):
         if cfg.control_mode == "direct_lqr":
             learned = model_problem(self._problem, self.policy.acting_hamiltonian)
             ctrl = self._controller
-            its, polish, starts, gauss_newton = (
-                (cfg.act_direct_iterations, cfg.act_direct_polish, ctrl.restarts, ctrl.gauss_newton)
+            its, polish, starts, gauss_newton, search = (
+                (
+                    cfg.act_direct_iterations, cfg.act_direct_polish, ctrl.restarts,
+                    ctrl.gauss_newton, ctrl.search,
+                )
                 if acting
-                else (_QUERY_ITERATIONS, 0, 1, 0)
+                else (_QUERY_ITERATIONS, 0, 1, 0, 0)
+            )  # fmt: skip
+            states, controls, _ = direct_plan(
+                learned, q0, its, polish, starts, gauss_newton, search
             )
-            states, controls, _ = direct_plan(learned, q0, its, polish, starts, gauss_newton)
             return states[:, :-1], controls
         q_hat, p_hat, _, _ = self.plan_extremal(q0)
         h = self.policy.acting_hamiltonian
@@ -710,17 +718,24 @@ class NeuralPMP(BaseAlgorithm):
         """Fit ``h_θ``'s dynamics heads to convergence on the local memory
         (:meth:`~pmp_agents.training.tuples.TupleData.final_fit`, no new ``f``). With
         ``keep_best`` (``kept_cost``: the kept checkpoint's validation J) the fitted model is
-        validated once (counted) and kept only if its J is lower. Return the callback's
-        "go on" and the kept model's validation J."""
+        validated once (counted) and kept only if its J is lower; under
+        :meth:`_acting_validation` both J are the acting planner's (the kept model's again,
+        counted). Return the callback's "go on" and the kept model's validation J."""
         if len(data.local) == 0:  # local_samples = plan_queries = 0: nothing to fit on
             return True, kept_cost
+        acting = self._acting_validation()
+        if acting and kept_cost is not None:  # the kept model's J as predict plans (counted)
+            before = self._counts.total
+            kept_cost = self._validation_cost(acting=True)
+            if not advance_timesteps(self, callback, self._counts.total - before):
+                return False, kept_cost
         h = self.policy.hamiltonian
         kept = copy.deepcopy(h.state_dict())
         self.logger.record("train/loss_final_fit", data.final_fit(h, steps))
         if kept_cost is None:
             return True, None
         before = self._counts.total
-        j = self._validation_cost()
+        j = self._validation_cost(acting)
         chosen = math.isfinite(j) and j < kept_cost
         if not chosen:
             h.load_state_dict(kept)
@@ -744,7 +759,7 @@ class NeuralPMP(BaseAlgorithm):
             before = self._counts.total
             with self._learning_plans():
                 q_plan, u_plan = self._plan_nodes(pick, acting=True)
-            stored = data.push_plan(q_plan, u_plan, keep=True)
+            stored = data.push_plan(q_plan, u_plan, keep=True) + self._search_rollouts(data)
             self.logger.record("train/refine_nodes", float(stored))
             if not advance_timesteps(self, callback, self._counts.total - before):
                 if kept_cost is not None:  # stopped by a callback: the lowest J so far
@@ -754,7 +769,7 @@ class NeuralPMP(BaseAlgorithm):
             if kept_cost is None:  # no keep_best: the last refit stays
                 continue
             before = self._counts.total
-            j = self._validation_cost()
+            j = self._validation_cost(self._acting_validation())
             go_on = advance_timesteps(self, callback, self._counts.total - before)
             lower = math.isfinite(j) and j < kept_cost
             if lower:
@@ -771,6 +786,33 @@ class NeuralPMP(BaseAlgorithm):
             h.load_state_dict(best)
         return True
 
+    def _acting_validation(self) -> bool:
+        """Whether the final fit and the refine rounds validate with the acting planner:
+        under ``refine_search``, whose data go along the swings the acting search finds. A
+        model whose acting plans fail on a few states passes a validation planned from
+        ``u = 0`` alone (the acrobot, session 32); ``docs/neural_pmp_generality.md``."""
+        cfg = self.config
+        return cfg.control_mode == "direct_lqr" and cfg.refine_search > 0
+
+    def _search_rollouts(self, data) -> int:
+        """``refine_search``: true rollouts (counted) from ``plan_queries`` train states along
+        the cheapest on the model of ``refine_search`` bang-bang schedules and along the
+        20-iteration plan on the model from there; ``f`` queried at their nodes (counted,
+        kept). Return the nodes stored (0 without ``refine_search``)."""
+        cfg = self.config
+        if cfg.control_mode != "direct_lqr" or cfg.refine_search == 0:
+            return 0
+        pick = self._pool[torch.randint(0, self._pool.shape[0], (cfg.plan_queries,))]
+        pick = pick.to(torch.float64)
+        learned = model_problem(self._problem, self.policy.acting_hamiltonian)
+        bang = search_controls(learned, pick, cfg.refine_search)
+        planned = direct_plan(learned, pick, _QUERY_ITERATIONS, search=cfg.refine_search)[1]
+        stored = 0
+        for controls in (bang, planned):
+            states = self._access.rollout(pick, controls=controls).states[:, :-1]
+            stored += data.push_plan(states, controls, keep=True)
+        return stored
+
     def _final_check(self) -> bool:
         """Whether phase 1 ends with the final fit's validation (one more counted rollout)."""
         cfg, structured = self.config, hasattr(self.policy.hamiltonian, "parts")
@@ -780,8 +822,13 @@ class NeuralPMP(BaseAlgorithm):
         """Counted evaluations after phase 1's loop and its last validation, at most: the
         final fit's validation and each refine round's plan nodes and validation."""
         cfg, rounds = self.config, self._refine_rounds()
-        plan = cfg.plan_queries * self._access.num_steps
-        return (1 + rounds) * self._final_check() * self._evaluation_cost() + rounds * plan
+        acc = self._access
+        plan = cfg.plan_queries * acc.num_steps
+        validations = 1 + rounds
+        if self._acting_validation():
+            plan *= 3 + 2 * acc.evaluations_per_step  # the search's rollouts and their nodes
+            validations += 1  # the kept model's J as predict plans
+        return validations * self._final_check() * self._evaluation_cost() + rounds * plan
 
     def _refine_rounds(self) -> int:
         """Refine rounds after the final fit: :meth:`NeuralPMPConfig.refine`, where there are

@@ -9,8 +9,15 @@ import torch
 
 from pmp_agents import NeuralPMP
 from pmp_agents.config import PRESETS, NeuralPMPConfig
-from pmp_agents.direct import direct_plan, lqr_gains, model_problem, restart_controls
+from pmp_agents.direct import (
+    direct_plan,
+    lqr_gains,
+    model_problem,
+    restart_controls,
+    search_controls,
+)
 from pmp_agents.envs import ControlProblem, get_problem
+from pmp_agents.envs.rollout import rollout
 from pmp_agents.nets import HamiltonianNet
 
 
@@ -48,6 +55,36 @@ def test_direct_plan_on_an_exact_model_reaches_the_riccati_optimum(lqr):
     )
     torch.testing.assert_close(cost, exact.cost, rtol=1e-5, atol=0)
     torch.testing.assert_close(controls, exact.controls, rtol=0, atol=1e-3)
+
+
+def test_the_search_start_is_the_cheapest_schedule_and_lowers_no_plan():
+    """``search_controls``: bang-bang at 0.9 of the box, one seeded set of schedules for every
+    state (a state's start does not depend on its batch), the cheapest of them (the first 8
+    of 64 are the 8 drawn alone, so 64 never cost more); a plan with the search start beside
+    ``u = 0`` never ends higher on the model than from ``u = 0`` alone."""
+    problem = get_problem("Pendulum-cont")
+    learned = model_problem(problem, _ExactParts(problem))
+    q0 = problem.sample_initial_states(6, "test", np.random.default_rng(5))
+    u64 = search_controls(learned, q0, 64)
+    assert u64.shape == (6, problem.num_steps, 1)
+    low, high = float(problem._low_np[0]), float(problem._high_np[0])
+    bang = 0.5 * (low + high) + 0.45 * (high - low) * torch.tensor([-1.0, 1.0], dtype=u64.dtype)
+    assert torch.isin(u64, bang).all()
+    torch.testing.assert_close(search_controls(learned, q0[2:4], 64), u64[2:4], rtol=0, atol=0)
+
+    def cost(u):
+        with torch.no_grad():
+            return rollout(problem, q0, controls=u).total_cost
+
+    assert bool((cost(u64) <= cost(search_controls(learned, q0, 8))).all())
+    plain = direct_plan(learned, q0, iterations=4)[2]
+    assert bool((direct_plan(learned, q0, iterations=4, search=64)[2] <= plain).all())
+    # with no iterations the plan is the cheaper start: the search's, where it beats u = 0
+    zero = cost(torch.full_like(u64, 0.5 * (low + high)))
+    torch.testing.assert_close(
+        direct_plan(learned, q0, iterations=0, search=64)[2], torch.minimum(zero, cost(u64))
+    )
+    assert bool((cost(u64) < zero).any())
 
 
 def test_the_newton_polish_finishes_a_short_plan(lqr):
@@ -340,7 +377,8 @@ def test_refine_rounds_plan_from_the_latest_refit_keep_their_nodes_and_stop_afte
     validated, planned, stored = [], [], []
     costs = iter([3.0, 1.0] + [1.5] * patience + [0.5])  # against the kept 2.5: miss, lower, misses
 
-    def validation():
+    def validation(acting=False):
+        assert not acting  # without refine_search the rounds validate as learn plans
         validated.append(snapshot())
         return next(costs)
 
@@ -388,37 +426,100 @@ def test_refine_rounds_plan_from_the_latest_refit_keep_their_nodes_and_stop_afte
 
 
 def test_learn_plans_from_one_start_and_predict_with_act_direct_restarts(monkeypatch):
-    """The validations and the refine rounds plan from ``u = 0`` alone and polish with
-    Newton from the start, so ``act_direct_restarts`` and ``act_direct_gauss_newton`` change
-    acting only: the same trained weights and counts with 1 start and no Gauss-Newton steps
-    or 3 starts and 2 of them, and ``predict`` afterwards plans with 3 and 2."""
+    """The validations and the refine rounds plan from ``u = 0`` alone, polish with Newton
+    from the start and search no schedules, so ``act_direct_restarts``,
+    ``act_direct_gauss_newton`` and ``act_direct_search`` change acting only: the same
+    trained weights and counts with 1 start, no Gauss-Newton steps and no search or 3
+    starts, 2 of them and a search of 4, and ``predict`` afterwards plans with those."""
     import pmp_agents.controllers as controllers
     import pmp_agents.neural_pmp as neural_pmp
 
     calls = []
 
-    def recording(learned, q0, iterations, polish_iters=0, restarts=1, gauss_newton=0):
-        calls.append((int(restarts), int(gauss_newton)))
-        return direct_plan(learned, q0, iterations, polish_iters, restarts, gauss_newton)
+    def recording(learned, q0, iterations, polish_iters=0, restarts=1, gauss_newton=0, search=0):
+        calls.append((int(restarts), int(gauss_newton), int(search)))
+        return direct_plan(learned, q0, iterations, polish_iters, restarts, gauss_newton, search)
 
     monkeypatch.setattr(controllers, "direct_plan", recording)
     monkeypatch.setattr(neural_pmp, "direct_plan", recording)
 
-    def make(starts, gauss_newton):
-        return NeuralPMP(
-            "LQR-n2", seed=0, control_mode="direct_lqr", forward_iterations=4,
-            warmup_iterations=1, eval_interval=2, backward_iterations=0, plan_queries=4,
-            act_direct_iterations=10, act_direct_polish=3, final_fit_steps=50,
-            refine_rounds=1, act_direct_restarts=starts, act_direct_gauss_newton=gauss_newton,
-        )  # fmt: skip
-
-    one, three = make(1, 0).learn(), make(3, 2)
+    one, three = _tiny_direct(1, 0).learn(), _tiny_direct(3, 2, act_direct_search=4)
     calls.clear()
     three.learn()
-    assert calls and set(calls) == {(1, 0)}
+    assert calls and set(calls) == {(1, 0, 0)}
     assert three.num_timesteps == one.num_timesteps
     for name, value in one.policy.state_dict().items():
         torch.testing.assert_close(three.policy.state_dict()[name], value, rtol=0, atol=0)
     calls.clear()
     three.predict(np.zeros((2, 2), dtype=np.float32), episode_start=np.ones(2, dtype=bool))
-    assert calls == [(3, 2)]
+    assert calls == [(3, 2, 4)]
+    with pytest.raises(ValueError, match="act_direct_search must be an integer >= 0"):
+        _tiny_direct(1, 0, act_direct_search=-1)
+
+
+def _tiny_direct(starts, gauss_newton, **kw):
+    return NeuralPMP(
+        "LQR-n2", seed=0, control_mode="direct_lqr", forward_iterations=4,
+        warmup_iterations=1, eval_interval=2, backward_iterations=0, plan_queries=4,
+        act_direct_iterations=10, act_direct_polish=3, final_fit_steps=50,
+        refine_rounds=1, act_direct_restarts=starts, act_direct_gauss_newton=gauss_newton, **kw,
+    )  # fmt: skip
+
+
+def test_refine_search_rolls_out_the_true_system_along_the_search_and_counts_it(monkeypatch):
+    """``refine_search``: each refine round also rolls out the true system from
+    ``plan_queries`` train states along the search's schedule and the plan from it (counted,
+    ``N ·`` evaluations per step each), and queries ``f`` at those nodes (kept in the local
+    memory): per round ``plan_queries · N · (2 + 2 · evaluations per step)`` more counted
+    evaluations than without, and one validation more, as the budget estimate says; the
+    stored rows are the true rollouts' states."""
+    import pmp_agents.training.tuples as tuples
+
+    pushed = []
+    original = tuples.TupleData.push_plan
+
+    def recording(self, q, u, keep=False):
+        pushed.append((q.detach().clone(), u.detach().clone(), keep))
+        return original(self, q, u, keep)
+
+    monkeypatch.setattr(tuples.TupleData, "push_plan", recording)
+    plain = _tiny_direct(1, 0)
+    plain_estimate = plain._forward_estimate(plain.config.forward_iterations)
+    plain.learn()
+    pushed.clear()
+    searched = _tiny_direct(1, 0, refine_search=8)
+    estimate = searched._forward_estimate(searched.config.forward_iterations)
+    searched.learn()
+    acc, n_q = searched._access, searched.config.plan_queries
+    # and the kept phase-1 model's validation once more, by the acting planner
+    extra = n_q * acc.num_steps * (2 + 2 * acc.evaluations_per_step) + searched._evaluation_cost()
+    assert searched.num_timesteps == plain.num_timesteps + extra
+    assert estimate == plain_estimate + extra
+    assert searched.num_timesteps <= estimate
+    search_rows = [(q, u) for q, u, keep in pushed if keep][-2:]
+    problem = get_problem("LQR-n2")
+    for q, u in search_rows:
+        truth = rollout(problem, q[:, 0], controls=u).states[:, :-1]
+        torch.testing.assert_close(q, truth)
+    with pytest.raises(ValueError, match="refine_search must be an integer >= 0"):
+        _tiny_direct(1, 0, refine_search=-1)
+
+
+def test_refine_search_validates_the_final_fit_and_the_rounds_with_the_acting_planner(monkeypatch):
+    """Under ``refine_search`` phase 1's validations plan from ``u = 0`` alone, and the kept
+    phase-1 model, the final fit and each refine round are validated with the acting
+    planner's starts, Gauss-Newton steps and search: three such validations here (one
+    round), each one episode-start plan."""
+    import pmp_agents.controllers as controllers
+
+    calls = []
+
+    def recording(learned, q0, iterations, polish_iters=0, restarts=1, gauss_newton=0, search=0):
+        calls.append((int(restarts), int(gauss_newton), int(search)))
+        return direct_plan(learned, q0, iterations, polish_iters, restarts, gauss_newton, search)
+
+    monkeypatch.setattr(controllers, "direct_plan", recording)
+    _tiny_direct(3, 2, act_direct_search=4, refine_search=8).learn()
+    first = len(calls) - 3
+    assert first >= 1
+    assert calls == [(1, 0, 0)] * first + [(3, 2, 4)] * 3
