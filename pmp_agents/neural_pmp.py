@@ -462,7 +462,7 @@ class NeuralPMP(BaseAlgorithm):
         ``u = 0`` alone and polish with Newton from the start; ``predict`` (and a callback's
         evaluation) keeps ``act_direct_restarts`` and ``act_direct_gauss_newton``, and so do
         the final fit's and the refine rounds' validations under ``refine_search``
-        (:meth:`_acting_validation`). On the
+        (:meth:`_refine_searching`). On the
         cart-pole swing-up, five seeds trained so and acting with 6 starts were +0.94 % from
         the best known plans on average (−0.16 % against the reference of the time, 1 % high);
         trained with 6 starts, +1.72 % against that reference (one seed +6.0 %), in 2.7× the
@@ -719,11 +719,11 @@ class NeuralPMP(BaseAlgorithm):
         (:meth:`~pmp_agents.training.tuples.TupleData.final_fit`, no new ``f``). With
         ``keep_best`` (``kept_cost``: the kept checkpoint's validation J) the fitted model is
         validated once (counted) and kept only if its J is lower; under
-        :meth:`_acting_validation` both J are the acting planner's (the kept model's again,
+        :meth:`_refine_searching` both J are the acting planner's (the kept model's again,
         counted). Return the callback's "go on" and the kept model's validation J."""
         if len(data.local) == 0:  # local_samples = plan_queries = 0: nothing to fit on
             return True, kept_cost
-        acting = self._acting_validation()
+        acting = self._refine_searching()
         if acting and kept_cost is not None:  # the kept model's J as predict plans (counted)
             before = self._counts.total
             kept_cost = self._validation_cost(acting=True)
@@ -769,7 +769,7 @@ class NeuralPMP(BaseAlgorithm):
             if kept_cost is None:  # no keep_best: the last refit stays
                 continue
             before = self._counts.total
-            j = self._validation_cost(self._acting_validation())
+            j = self._validation_cost(self._refine_searching())
             go_on = advance_timesteps(self, callback, self._counts.total - before)
             lower = math.isfinite(j) and j < kept_cost
             if lower:
@@ -786,9 +786,10 @@ class NeuralPMP(BaseAlgorithm):
             h.load_state_dict(best)
         return True
 
-    def _acting_validation(self) -> bool:
-        """Whether the final fit and the refine rounds validate with the acting planner:
-        under ``refine_search``, whose data go along the swings the acting search finds. A
+    def _refine_searching(self) -> bool:
+        """Whether ``refine_search`` is on (under ``direct_lqr``): the refine rounds then also
+        make :meth:`_search_rollouts`, and the final fit and the rounds validate with the
+        acting planner, since those data go along the swings the acting search finds. A
         model whose acting plans fail on a few states passes a validation planned from
         ``u = 0`` alone (the acrobot, session 32); ``docs/neural_pmp_generality.md``."""
         cfg = self.config
@@ -799,9 +800,9 @@ class NeuralPMP(BaseAlgorithm):
         the cheapest on the model of ``refine_search`` bang-bang schedules and along the
         20-iteration plan on the model from there; ``f`` queried at their nodes (counted,
         kept). Return the nodes stored (0 without ``refine_search``)."""
-        cfg = self.config
-        if cfg.control_mode != "direct_lqr" or cfg.refine_search == 0:
+        if not self._refine_searching():
             return 0
+        cfg = self.config
         pick = self._pool[torch.randint(0, self._pool.shape[0], (cfg.plan_queries,))]
         pick = pick.to(torch.float64)
         learned = model_problem(self._problem, self.policy.acting_hamiltonian)
@@ -820,12 +821,14 @@ class NeuralPMP(BaseAlgorithm):
 
     def _closing_cost(self) -> int:
         """Counted evaluations after phase 1's loop and its last validation, at most: the
-        final fit's validation and each refine round's plan nodes and validation."""
+        final fit's validation and each refine round's plan nodes and validation (with
+        ``refine_search`` also the search's rollouts and nodes, and the kept model's J
+        again)."""
         cfg, rounds = self.config, self._refine_rounds()
         acc = self._access
         plan = cfg.plan_queries * acc.num_steps
         validations = 1 + rounds
-        if self._acting_validation():
+        if self._refine_searching():
             plan *= 3 + 2 * acc.evaluations_per_step  # the search's rollouts and their nodes
             validations += 1  # the kept model's J as predict plans
         return validations * self._final_check() * self._evaluation_cost() + rounds * plan
