@@ -165,7 +165,12 @@ class OracleResult:
 #:   iterations give J 0.45295 (13 of 32 converged, 1985 s); 150 iterations and the Newton
 #:   polish (53 iterations) give 0.45294, every state within 1e-4 of it and **all 32 at KKT
 #:   < 1e-7** (364 s beside two jobs). L-BFGS alone at 150 iterations had given 0.524 on
-#:   these states (session 21), 16 % above.
+#:   these states (session 21), 16 % above. Session 34 (the first 32 test-split states of
+#:   rng 0 / 777): every one of these is a KKT point, but the two draws disagree with more:
+#:   8 / 16 / 32 "bang-search" starts give J 0.40506 / 0.40009 / 0.39548 on rng 0 (two:
+#:   0.45777) and 8 / 16 give 0.39589 / 0.38841 on rng 777 (two: 0.45252), all 32 states
+#:   at KKT points each time (228 / 306 / 467 s and 249 / 316 s, one to three jobs). Default
+#:   now 16 starts; the reference is still an upper bound (32 are 1.2 % lower on rng 0).
 #: - Quadrotor2D (T=3, 60 steps): from u=0 (hover thrust), 200 iterations, 16 states:
 #:   J 0.763 (zero control 2508; final g 0.014), KKT median 0.67, max 3.7 (none converged:
 #:   aggressive manoeuvres put thrusts on the bounds), 182 CPU s. A random restart (8
@@ -196,7 +201,7 @@ ORACLE_SETTINGS: dict[str, dict[str, Any]] = {
         "max_iters": 10,
         "polish_iters": 120,
     },
-    "AcrobotProblem": {"inits": ["bang-search", "bang-search"], "max_iters": 150},
+    "AcrobotProblem": {"inits": ["bang-search"] * 16, "max_iters": 150},
     "Quadrotor2DProblem": {"inits": ["zero", "lqr"], "max_iters": 50},
     "default": {"inits": ["zero", "lqr", "random", "random"], "max_iters": 300},
 }

@@ -189,6 +189,19 @@ class NeuralPMPConfig:
         (the acrobot's plans that wind the elbow), so it pays only on a model that is right
         along them: see ``refine_search``. Measured in sessions 32–33
         (``docs/neural_pmp_generality.md``).
+    :param act_direct_search_sets: ``direct_lqr``, with ``act_direct_search``: starts of the
+        acting plan's long search (:func:`~pmp_agents.direct.long_search_plan`; 0: none).
+        Each is the cheapest on the model of its own seeded set of ``act_direct_search``
+        schedules; they run ``act_direct_search_iterations`` L-BFGS iterations and the
+        polish apart from the short plan's starts, and per state the plan with the lower
+        cost on the model is kept. Acting only, like ``act_direct_restarts`` (with its
+        exception). On the acrobot the short plan's starts end in local minima of the model
+        that a long solve from other swings leaves: five models trained with
+        ``refine_search=256, act_direct_search=2048`` go from +20.6 % to +14.3 % on 32 test
+        states against the 16-start oracle with 2 sets, in about 2× the plan time (session
+        34, ``docs/neural_pmp_generality.md``).
+    :param act_direct_search_iterations: ``direct_lqr``: L-BFGS iterations of the long
+        search's starts, before the polish (150: the oracle's on the acrobot).
     :param refine_search: ``direct_lqr``: bang-bang schedules of the refine rounds' search
         (0: none). Each round then also rolls out the true system (counted) from
         ``plan_queries`` more train states along two control sequences per state, the
@@ -261,6 +274,8 @@ class NeuralPMPConfig:
     act_direct_restarts: int = 6
     act_direct_gauss_newton: int = 20
     act_direct_search: int = 0
+    act_direct_search_sets: int = 0
+    act_direct_search_iterations: int = 150
     refine_search: int = 0
     solver: str = "rk4"
     solver_method: str | None = None
@@ -343,7 +358,7 @@ class NeuralPMPConfig:
             "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",
             "warmup_iterations", "backward_iterations", "hamiltonian_lr_outputs",
             "act_direct_polish", "act_direct_gauss_newton", "act_direct_search", "refine_search",
-            "act_continuation_steps",
+            "act_continuation_steps", "act_direct_search_sets", "act_direct_search_iterations",
         )  # fmt: skip
         for names, low in ((positive, 1), (non_negative, 0)):
             for name in names:
@@ -369,6 +384,12 @@ class NeuralPMPConfig:
             raise ValueError(
                 "act_sweep_substeps must be a positive integer or None; received "
                 f"{self.act_sweep_substeps!r}."
+            )
+        if self.act_direct_search_sets > 0 and self.act_direct_search == 0:
+            raise ValueError(
+                f"act_direct_search_sets={self.act_direct_search_sets} draws its starts from "
+                "sets of act_direct_search bang-bang schedules, and act_direct_search is 0. To "
+                "fix, pass act_direct_search > 0 (e.g. 2048) or act_direct_search_sets=0."
             )
         if not (math.isfinite(self.exploration_noise) and self.exploration_noise >= 0):
             raise ValueError(

@@ -31,7 +31,14 @@ from collections.abc import Callable
 
 import torch
 
-from pmp_agents.direct import direct_plan, lqr_gains, model_problem, require_learned_dynamics
+from pmp_agents.direct import (
+    direct_plan,
+    long_search_plan,
+    lower_plan,
+    lqr_gains,
+    model_problem,
+    require_learned_dynamics,
+)
 from pmp_agents.flows import hamiltonian_flow
 from pmp_agents.sweep import Extremal, newton_minimiser, solve_extremal
 
@@ -423,16 +430,22 @@ class DirectLQR:
     :param gauss_newton: how many of the polish's first iterations are Gauss-Newton (Newton
         after them).
     :param search: bang-bang schedules of each plan's search start (0: none).
+    :param search_sets: starts of the long search (:func:`~pmp_agents.direct.long_search_plan`,
+        each from its own set of ``search`` schedules; 0, or ``search`` 0: none); per state
+        the plan with the lower ``Ĵ`` of it and the short plan is kept.
+    :param search_iterations: L-BFGS iterations of the long search, before the polish.
     """
 
     def __init__(
         self, policy, problem, iterations: int, polish: int = 0, restarts: int = 1,
-        gauss_newton: int = 0, search: int = 0,
+        gauss_newton: int = 0, search: int = 0, search_sets: int = 0,
+        search_iterations: int = 150,
     ) -> None:  # fmt: skip
         require_learned_dynamics(policy.acting_hamiltonian)
         self.policy, self.problem, self.iterations = policy, problem, int(iterations)
         self.polish, self.restarts = int(polish), int(restarts)
         self.gauss_newton, self.search = int(gauss_newton), int(search)
+        self.search_sets, self.search_iterations = int(search_sets), int(search_iterations)
         self.n, self.m = problem.state_dim, problem.control_dim
         self.num_steps = problem.num_steps
 
@@ -444,14 +457,29 @@ class DirectLQR:
     def _node_width(self) -> int:
         return self.n + self.m + self.m * self.n
 
-    def plan(self, q0: torch.Tensor, k0: int = 0):
-        """``(x̂ [B, N−k0+1, n], û [B, N−k0, m], K [B, N−k0, m, n], Ĵ [B])`` from ``q0`` at
-        ``t_{k0}``."""
+    def solve(self, q0: torch.Tensor, k0: int = 0):
+        """``(x̂ [B, N−k0+1, n], û [B, N−k0, m], Ĵ [B])``: the plan on the learned model from
+        ``q0`` at ``t_{k0}`` (the short plan, and the long search where it is on)."""
         learned = model_problem(self.problem, self.policy.acting_hamiltonian, k0)
-        states, controls, cost = direct_plan(
+        plan = direct_plan(
             learned, q0, self.iterations, self.polish, self.restarts, self.gauss_newton,
             self.search,
         )  # fmt: skip
+        if self.search > 0 and self.search_sets > 0:
+            plan = lower_plan(
+                plan,
+                long_search_plan(
+                    learned, q0, self.search, self.search_sets, self.search_iterations,
+                    self.polish, self.gauss_newton,
+                ),
+            )  # fmt: skip
+        return plan
+
+    def plan(self, q0: torch.Tensor, k0: int = 0):
+        """``(x̂ [B, N−k0+1, n], û [B, N−k0, m], K [B, N−k0, m, n], Ĵ [B])`` from ``q0`` at
+        ``t_{k0}`` (:meth:`solve`, then the LQR gains around it)."""
+        states, controls, cost = self.solve(q0, k0)
+        learned = model_problem(self.problem, self.policy.acting_hamiltonian, k0)
         return states, controls, lqr_gains(learned, states, controls), cost
 
     def start(self, q0: torch.Tensor, k0: int, deterministic: bool) -> torch.Tensor:
@@ -486,6 +514,7 @@ def make_controller(
         return DirectLQR(
             policy, problem, cfg.act_direct_iterations, cfg.act_direct_polish,
             cfg.act_direct_restarts, cfg.act_direct_gauss_newton, cfg.act_direct_search,
+            cfg.act_direct_search_sets, cfg.act_direct_search_iterations,
         )  # fmt: skip
     midpoint = mode.endswith("_midpoint")
     family = mode[: -len("_midpoint")] if midpoint else mode

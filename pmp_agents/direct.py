@@ -29,7 +29,10 @@ import torch
 
 from pmp_agents.envs import ControlProblem, ilqr
 
-__all__ = ["direct_plan", "lqr_gains", "model_problem", "require_learned_dynamics"]
+__all__ = [
+    "direct_plan", "long_search_plan", "lower_plan", "lqr_gains", "model_problem",
+    "require_learned_dynamics",
+]  # fmt: skip
 
 
 def require_learned_dynamics(hamiltonian) -> None:
@@ -99,15 +102,17 @@ def restart_controls(learned: ControlProblem, restarts: int) -> torch.Tensor:
 _SEARCH_SEGMENTS = 20
 
 
-def search_controls(learned: ControlProblem, q0: torch.Tensor, samples: int) -> torch.Tensor:
+def search_controls(
+    learned: ControlProblem, q0: torch.Tensor, samples: int, seed: int = _RESTART_SEED
+) -> torch.Tensor:
     """The search start of :func:`direct_plan`: per state ``[B, N, m]`` the cheapest on the
     model of ``samples`` fixed random bang-bang schedules (``min(20, N)`` equal pieces, each
-    control at 0.9 of the box on each piece; one seeded set for every state and call). A
-    global, coarse guess for the swings and winds the random starts' local minima miss; it
-    costs ``samples`` model rollouts per state and no evaluation of the true ``f``."""
+    control at 0.9 of the box on each piece; one set drawn from ``seed`` for every state and
+    call). A global, coarse guess for the swings and winds the random starts' local minima
+    miss; it costs ``samples`` model rollouts per state and no evaluation of the true ``f``."""
     from pmp_agents.baselines.oracle import _bang_bang_search  # the oracle imports the envs
 
-    rng = np.random.default_rng(_RESTART_SEED)
+    rng = np.random.default_rng(int(seed))
     segments = min(_SEARCH_SEGMENTS, learned.num_steps)
     return _bang_bang_search(learned, q0, segments, rng, samples=int(samples), shared=True)
 
@@ -156,6 +161,45 @@ def direct_plan(
         init=init,
     )
     return res.rollout.states.detach(), res.controls.detach(), res.total_cost.detach()
+
+
+def long_search_plan(
+    learned: ControlProblem,
+    q0: torch.Tensor,
+    samples: int,
+    sets: int,
+    iterations: int,
+    polish_iters: int = 0,
+    gauss_newton: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The long search of the acting plan (``act_direct_search_sets``): ``sets`` starts per
+    state, each the cheapest on the model of its own set of ``samples`` bang-bang schedules
+    (:func:`search_controls` with seeds ``1 … sets``: sets other than that of
+    :func:`direct_plan`'s search start, seed 0), run for ``iterations`` L-BFGS iterations
+    and the polish, apart from the short plan's starts. Same return as :func:`direct_plan`."""
+    from pmp_agents.baselines.oracle import solve_oracle  # the oracle imports the envs
+
+    seeds = range(_RESTART_SEED + 1, _RESTART_SEED + 1 + int(sets))
+    init = torch.stack([search_controls(learned, q0, samples, seed) for seed in seeds])
+    res = solve_oracle(
+        learned,
+        q0,
+        restarts=[],
+        max_iters=int(iterations),
+        polish_iters=int(polish_iters),
+        polish_gauss_newton=int(gauss_newton),
+        init=init,
+    )
+    return res.rollout.states.detach(), res.controls.detach(), res.total_cost.detach()
+
+
+def lower_plan(first: tuple, second: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per state the plan ``(x̂, û, Ĵ)`` of ``first`` or ``second`` with the lower ``Ĵ``
+    (``first`` on ties and where ``second``'s is not finite)."""
+    take = torch.isfinite(second[2]) & (second[2] < first[2])
+    return tuple(
+        torch.where(take.view(-1, *[1] * (a.ndim - 1)), b, a) for a, b in zip(first, second)
+    )
 
 
 def lqr_gains(learned: ControlProblem, states: torch.Tensor, controls: torch.Tensor):

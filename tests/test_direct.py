@@ -11,6 +11,8 @@ from pmp_agents import NeuralPMP
 from pmp_agents.config import PRESETS, NeuralPMPConfig
 from pmp_agents.direct import (
     direct_plan,
+    long_search_plan,
+    lower_plan,
     lqr_gains,
     model_problem,
     restart_controls,
@@ -155,6 +157,72 @@ def test_restarts_leave_a_stationary_plan_and_never_raise_the_model_cost():
     assert starts.shape == (2, problem.num_steps, 1)
     assert float(starts.abs().max()) <= 0.9 and bool((starts[0] != starts[1]).any())
     torch.testing.assert_close(restart_controls(problem, 3), starts, rtol=0, atol=0)
+
+
+def test_the_long_search_starts_from_seeded_sets_and_the_lower_plan_is_kept_per_state():
+    """``long_search_plan``: one start per seeded set of schedules (seeds 1, 2, …: not the
+    short plan's search start, seed 0), independent of the batch; on the double well from
+    ``x0 = 0`` it reaches a well where the short plan from ``u = 0`` stays at the stationary
+    ``J = 1``. ``lower_plan`` keeps per state the plan with the lower ``Ĵ``, and the first
+    where the second is NaN."""
+    problem = _DoubleWell()
+    rest = problem.sample_initial_states(4, "test", np.random.default_rng(2))
+    q0 = torch.cat([torch.zeros(1, 1, dtype=torch.float64), rest])
+    torch.testing.assert_close(
+        search_controls(problem, q0, 16, seed=0), search_controls(problem, q0, 16), rtol=0, atol=0
+    )
+    assert bool(
+        (search_controls(problem, q0, 16, seed=1) != search_controls(problem, q0, 16)).any()
+    )
+    with torch.no_grad():  # with no iterations the start itself: the set of seed 1
+        first = rollout(problem, q0, controls=search_controls(problem, q0, 16, seed=1))
+    torch.testing.assert_close(long_search_plan(problem, q0, 16, 1, 0)[2], first.total_cost)
+    short = direct_plan(problem, q0, iterations=30)
+    long = long_search_plan(problem, q0, samples=16, sets=2, iterations=30)
+    assert float(short[2][0]) == pytest.approx(1.0, abs=1e-9) and float(long[2][0]) < 0.05
+    alone = long_search_plan(problem, q0[2:3], samples=16, sets=2, iterations=30)
+    torch.testing.assert_close(alone[1][0], long[1][2], rtol=0, atol=1e-9)
+    states, controls, cost = lower_plan(short, long)
+    torch.testing.assert_close(cost, torch.minimum(short[2], long[2]), rtol=0, atol=0)
+    take = long[2] < short[2]
+    assert bool(take[0])
+    for got, a, b in zip((states, controls), short, long):
+        torch.testing.assert_close(got[take], b[take], rtol=0, atol=0)
+        torch.testing.assert_close(got[~take], a[~take], rtol=0, atol=0)
+    nan = (long[0], long[1], torch.full_like(long[2], float("nan")))
+    torch.testing.assert_close(lower_plan(short, nan)[2], short[2], rtol=0, atol=0)
+
+
+def test_the_long_search_acts_only_and_needs_the_search(monkeypatch):
+    """``act_direct_search_sets``: ``predict``'s plan runs the long search (the search's
+    schedules, the sets, ``act_direct_search_iterations``, the acting polish), ``learn``'s
+    plans never do, so the trained weights are those without it; without
+    ``act_direct_search`` it is refused with the fix."""
+    import pmp_agents.controllers as controllers
+
+    calls = []
+
+    def recording(learned, q0, samples, sets, iterations, polish_iters=0, gauss_newton=0):
+        calls.append(
+            (int(samples), int(sets), int(iterations), int(polish_iters), int(gauss_newton))
+        )
+        return long_search_plan(learned, q0, samples, sets, iterations, polish_iters, gauss_newton)
+
+    monkeypatch.setattr(controllers, "long_search_plan", recording)
+    plain = _tiny_direct(3, 2, act_direct_search=4).learn()
+    deep = _tiny_direct(
+        3, 2, act_direct_search=4, act_direct_search_sets=2, act_direct_search_iterations=7
+    ).learn()
+    assert calls == []
+    for name, value in plain.policy.state_dict().items():
+        torch.testing.assert_close(deep.policy.state_dict()[name], value, rtol=0, atol=0)
+    obs = np.array([[0.5, -0.3], [0.1, 0.2]], dtype=np.float32)
+    start = np.ones(2, dtype=bool)
+    a_deep, _ = deep.predict(obs, episode_start=start, deterministic=True)
+    assert calls == [(4, 2, 7, 3, 2)]
+    assert np.all(np.isfinite(a_deep))
+    with pytest.raises(ValueError, match="act_direct_search_sets=2 draws its starts"):
+        _tiny_direct(1, 0, act_direct_search_sets=2)
 
 
 def test_lqr_gains_of_an_exact_linear_model_are_the_riccati_gains(lqr):
