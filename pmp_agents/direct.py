@@ -143,7 +143,6 @@ def direct_plan(
     :return: ``(x̂ [B, N+1, n], û [B, N, m], Ĵ [B])`` (float64, no graph; ``N`` the
         learned problem's steps).
     """
-    from pmp_agents.baselines.oracle import solve_oracle  # the oracle imports the envs
 
     starts = []
     if int(restarts) > 1:
@@ -151,10 +150,17 @@ def direct_plan(
     if int(search) > 0:
         starts.append(search_controls(learned, q0, search)[None])
     init = torch.cat(starts, 0) if starts else None
+    return _solve(learned, q0, ["zero"], init, iterations, polish_iters, gauss_newton)
+
+
+def _solve(learned, q0, names, init, iterations, polish_iters, gauss_newton):
+    """The oracle's solver on the model from the named starts and ``init``: ``(x̂, û, Ĵ)``."""
+    from pmp_agents.baselines.oracle import solve_oracle  # the oracle imports the envs
+
     res = solve_oracle(
         learned,
         q0,
-        restarts=["zero"],
+        restarts=names,
         max_iters=int(iterations),
         polish_iters=int(polish_iters),
         polish_gauss_newton=int(gauss_newton),
@@ -177,20 +183,9 @@ def long_search_plan(
     (:func:`search_controls` with seeds ``1 … sets``: sets other than that of
     :func:`direct_plan`'s search start, seed 0), run for ``iterations`` L-BFGS iterations
     and the polish, apart from the short plan's starts. Same return as :func:`direct_plan`."""
-    from pmp_agents.baselines.oracle import solve_oracle  # the oracle imports the envs
-
     seeds = range(_RESTART_SEED + 1, _RESTART_SEED + 1 + int(sets))
     init = torch.stack([search_controls(learned, q0, samples, seed) for seed in seeds])
-    res = solve_oracle(
-        learned,
-        q0,
-        restarts=[],
-        max_iters=int(iterations),
-        polish_iters=int(polish_iters),
-        polish_gauss_newton=int(gauss_newton),
-        init=init,
-    )
-    return res.rollout.states.detach(), res.controls.detach(), res.total_cost.detach()
+    return _solve(learned, q0, [], init, iterations, polish_iters, gauss_newton)
 
 
 def lower_plan(first: tuple, second: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
