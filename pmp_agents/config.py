@@ -202,6 +202,16 @@ class NeuralPMPConfig:
         34, ``docs/neural_pmp_generality.md``).
     :param act_direct_search_iterations: ``direct_lqr``: L-BFGS iterations of the long
         search's starts, before the polish (150: the oracle's on the acrobot).
+    :param act_direct_dp: ``direct_lqr``, problems with a 2-D state and a scalar control:
+        one more start of the acting plan from grid dynamic programming on the learned model
+        (:func:`~pmp_agents.direct.dp_plan`, over the model's state shift ± 3 state scales),
+        with the acting iterations and polish; per state the plan with the lower cost on the
+        model is kept. Acting only, like ``act_direct_restarts`` (with its exception). On
+        ``MountainCarLong-cont`` the acting starts end in local minima of an accurate model:
+        on a model refitted to the true ``f`` (a diagnosis) the acting plan is +72 % on 24
+        test states and +0.26 % with this start, in about 3× the plan time. The models
+        ``learn`` makes there are not yet accurate enough for it to matter (session 35,
+        ``docs/neural_pmp_generality.md``).
     :param refine_search: ``direct_lqr``: bang-bang schedules of the refine rounds' search
         (0: none). Each round then also rolls out the true system (counted) from
         ``plan_queries`` more train states along two control sequences per state, the
@@ -276,6 +286,7 @@ class NeuralPMPConfig:
     act_direct_search: int = 0
     act_direct_search_sets: int = 0
     act_direct_search_iterations: int = 150
+    act_direct_dp: bool = False
     refine_search: int = 0
     solver: str = "rk4"
     solver_method: str | None = None
@@ -384,6 +395,10 @@ class NeuralPMPConfig:
             raise ValueError(
                 "act_sweep_substeps must be a positive integer or None; received "
                 f"{self.act_sweep_substeps!r}."
+            )
+        if not isinstance(self.act_direct_dp, bool):
+            raise ValueError(
+                f"act_direct_dp must be True or False; received {self.act_direct_dp!r}."
             )
         if self.act_direct_search_sets > 0 and self.act_direct_search == 0:
             raise ValueError(

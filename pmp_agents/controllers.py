@@ -33,6 +33,8 @@ import torch
 
 from pmp_agents.direct import (
     direct_plan,
+    dp_bounds,
+    dp_plan,
     long_search_plan,
     lower_plan,
     lqr_gains,
@@ -434,14 +436,26 @@ class DirectLQR:
         each from its own set of ``search`` schedules; 0, or ``search`` 0: none); per state
         the plan with the lower ``Ĵ`` of it and the short plan is kept.
     :param search_iterations: L-BFGS iterations of the long search, before the polish.
+    :param dp: one more start from grid dynamic programming on the model
+        (:func:`~pmp_agents.direct.dp_plan`, over :func:`~pmp_agents.direct.dp_bounds`); per
+        state the plan with the lower ``Ĵ`` is kept. 2-D states and a scalar control only.
+    :raises ValueError: for ``dp`` on a problem without a 2-D state and a scalar control.
     """
 
     def __init__(
         self, policy, problem, iterations: int, polish: int = 0, restarts: int = 1,
         gauss_newton: int = 0, search: int = 0, search_sets: int = 0,
-        search_iterations: int = 150,
+        search_iterations: int = 150, dp: bool = False,
     ) -> None:  # fmt: skip
         require_learned_dynamics(policy.acting_hamiltonian)
+        if dp and (problem.state_dim, problem.control_dim) != (2, 1):
+            raise ValueError(
+                "act_direct_dp plans on a grid of a 2-D state with a scalar control; "
+                f"{type(problem).__name__} has state_dim {problem.state_dim} and control_dim "
+                f"{problem.control_dim}. To fix, pass act_direct_dp=False (the default) or use "
+                "act_direct_search for a global start in higher dimensions."
+            )
+        self.dp = bool(dp)
         self.policy, self.problem, self.iterations = policy, problem, int(iterations)
         self.polish, self.restarts = int(polish), int(restarts)
         self.gauss_newton, self.search = int(gauss_newton), int(search)
@@ -459,7 +473,8 @@ class DirectLQR:
 
     def solve(self, q0: torch.Tensor, k0: int = 0):
         """``(x̂ [B, N−k0+1, n], û [B, N−k0, m], Ĵ [B])``: the plan on the learned model from
-        ``q0`` at ``t_{k0}`` (the short plan, and the long search where it is on)."""
+        ``q0`` at ``t_{k0}`` (the short plan, and the long search and the DP start where
+        they are on)."""
         learned = model_problem(self.problem, self.policy.acting_hamiltonian, k0)
         plan = direct_plan(
             learned, q0, self.iterations, self.polish, self.restarts, self.gauss_newton,
@@ -471,6 +486,14 @@ class DirectLQR:
                 long_search_plan(
                     learned, q0, self.search, self.search_sets, self.search_iterations,
                     self.polish, self.gauss_newton,
+                ),
+            )  # fmt: skip
+        if self.dp:
+            bounds = dp_bounds(self.policy.acting_hamiltonian)
+            plan = lower_plan(
+                plan,
+                dp_plan(
+                    learned, q0, bounds, self.iterations, self.polish, self.gauss_newton
                 ),
             )  # fmt: skip
         return plan
@@ -514,7 +537,7 @@ def make_controller(
         return DirectLQR(
             policy, problem, cfg.act_direct_iterations, cfg.act_direct_polish,
             cfg.act_direct_restarts, cfg.act_direct_gauss_newton, cfg.act_direct_search,
-            cfg.act_direct_search_sets, cfg.act_direct_search_iterations,
+            cfg.act_direct_search_sets, cfg.act_direct_search_iterations, cfg.act_direct_dp,
         )  # fmt: skip
     midpoint = mode.endswith("_midpoint")
     family = mode[: -len("_midpoint")] if midpoint else mode

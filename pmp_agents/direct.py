@@ -30,8 +30,8 @@ import torch
 from pmp_agents.envs import ControlProblem, ilqr
 
 __all__ = [
-    "direct_plan", "long_search_plan", "lower_plan", "lqr_gains", "model_problem",
-    "require_learned_dynamics",
+    "direct_plan", "dp_bounds", "dp_plan", "long_search_plan", "lower_plan", "lqr_gains",
+    "model_problem", "require_learned_dynamics",
 ]  # fmt: skip
 
 
@@ -185,6 +185,39 @@ def long_search_plan(
     and the polish, apart from the short plan's starts. Same return as :func:`direct_plan`."""
     seeds = range(_RESTART_SEED + 1, _RESTART_SEED + 1 + int(sets))
     init = torch.stack([search_controls(learned, q0, samples, seed) for seed in seeds])
+    return _solve(learned, q0, [], init, iterations, polish_iters, gauss_newton)
+
+
+#: the grid DP start's box: the model's state shift ± this many state scales, per coordinate
+#: (the bound within which the replay keeps flow nodes)
+DP_SCALES = 3.0
+
+
+def dp_bounds(hamiltonian) -> list[list[float]]:
+    """The grid DP start's box ``[[lo, hi], [lo, hi]]``: ``q_shift ± DP_SCALES · q_scale`` of
+    the learned ``hamiltonian`` (scales from the data; no constant of the problem's)."""
+    shift, scale = hamiltonian.q_shift.double(), hamiltonian.q_scale.double()
+    return [[float(s - DP_SCALES * c), float(s + DP_SCALES * c)] for s, c in zip(shift, scale)]
+
+
+def dp_plan(
+    learned: ControlProblem,
+    q0: torch.Tensor,
+    bounds,
+    iterations: int,
+    polish_iters: int = 0,
+    gauss_newton: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The acting plan's grid DP start (``act_direct_dp``): backward dynamic programming on the
+    model's own ``f`` over ``bounds`` (the oracle's
+    :func:`~pmp_agents.baselines.oracle.grid_dp_controls`: 161 × 61 cells, 11 control levels),
+    its greedy controls rolled out on the model, then ``iterations`` L-BFGS iterations and the
+    polish. A global, coarse start: it picks the basin (how many swings) where starts from
+    ``u = 0`` or random controls end in a local minimum. 2-D states and a scalar control only;
+    no evaluation of the true ``f``. Same return as :func:`direct_plan`."""
+    from pmp_agents.baselines.oracle import grid_dp_controls  # the oracle imports the envs
+
+    init = grid_dp_controls(learned, q0.to(torch.float64), bounds)[None]
     return _solve(learned, q0, [], init, iterations, polish_iters, gauss_newton)
 
 

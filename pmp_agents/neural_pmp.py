@@ -472,12 +472,12 @@ class NeuralPMP(BaseAlgorithm):
         if not hasattr(ctrl, "restarts"):
             yield
             return
-        kept = ctrl.restarts, ctrl.gauss_newton, ctrl.search
-        ctrl.restarts, ctrl.gauss_newton, ctrl.search = 1, 0, 0
+        kept = ctrl.restarts, ctrl.gauss_newton, ctrl.search, ctrl.dp
+        ctrl.restarts, ctrl.gauss_newton, ctrl.search, ctrl.dp = 1, 0, 0, False
         try:
             yield
         finally:
-            ctrl.restarts, ctrl.gauss_newton, ctrl.search = kept
+            ctrl.restarts, ctrl.gauss_newton, ctrl.search, ctrl.dp = kept
 
     def _validation_cost(self, acting: bool = False) -> float:
         """True-dynamics J on the validation states (counted rollouts), planned as ``learn``

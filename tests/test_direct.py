@@ -10,7 +10,10 @@ import torch
 from pmp_agents import NeuralPMP
 from pmp_agents.config import PRESETS, NeuralPMPConfig
 from pmp_agents.direct import (
+    DP_SCALES,
     direct_plan,
+    dp_bounds,
+    dp_plan,
     long_search_plan,
     lower_plan,
     lqr_gains,
@@ -209,20 +212,80 @@ def test_the_long_search_acts_only_and_needs_the_search(monkeypatch):
         return long_search_plan(learned, q0, samples, sets, iterations, polish_iters, gauss_newton)
 
     monkeypatch.setattr(controllers, "long_search_plan", recording)
-    plain = _tiny_direct(3, 2, act_direct_search=4).learn()
-    deep = _tiny_direct(
-        3, 2, act_direct_search=4, act_direct_search_sets=2, act_direct_search_iterations=7
-    ).learn()
-    assert calls == []
-    for name, value in plain.policy.state_dict().items():
-        torch.testing.assert_close(deep.policy.state_dict()[name], value, rtol=0, atol=0)
-    obs = np.array([[0.5, -0.3], [0.1, 0.2]], dtype=np.float32)
-    start = np.ones(2, dtype=bool)
-    a_deep, _ = deep.predict(obs, episode_start=start, deterministic=True)
+    option = {"act_direct_search_sets": 2, "act_direct_search_iterations": 7}
+    action = _acting_only_option({"act_direct_search": 4}, option, calls)
     assert calls == [(4, 2, 7, 3, 2)]
-    assert np.all(np.isfinite(a_deep))
+    assert np.all(np.isfinite(action))
     with pytest.raises(ValueError, match="act_direct_search_sets=2 draws its starts"):
         _tiny_direct(1, 0, act_direct_search_sets=2)
+
+
+class _DoubleWell2(ControlProblem):
+    """``ẋ = v, v̇ = u``, ``l = 0.01 u²``, ``g = (x² − 1)² + v²``: from rest at ``x = 0`` the
+    plan ``u = 0`` is stationary (``J = 1``); either well costs about 0.01."""
+
+    state_dim, control_dim = 2, 1
+    control_low, control_high = (-2.0,), (2.0,)
+    control_weights = (0.01,)
+    default_horizon, default_dt = 2.0, 0.1
+
+    def dynamics(self, q, u):
+        return torch.stack([q[:, 1], self.clip_control(u)[:, 0]], -1)
+
+    def running_cost(self, q, u):
+        return 0.01 * (self.clip_control(u) ** 2).sum(1)
+
+    def terminal_cost(self, q):
+        return (q[:, 0] ** 2 - 1.0) ** 2 + q[:, 1] ** 2
+
+    def sample_initial_states(self, n, split="train", rng=None):
+        rng = np.random.default_rng() if rng is None else rng
+        return torch.as_tensor(rng.uniform(-0.3, 0.3, size=(n, 2)))
+
+
+def test_the_dp_start_leaves_the_stationary_plan_and_its_box_is_the_models_scales():
+    """``dp_plan``: from rest at ``x = 0`` of the 2-D double well, where the plan from ``u = 0``
+    stays at the stationary ``J = 1``, the grid DP start reaches a well; its plan does not
+    depend on the batch, and ``lower_plan`` of the two keeps it there. ``dp_bounds`` is the
+    net's ``q_shift ± DP_SCALES · q_scale``."""
+    problem = _DoubleWell2()
+    rest = problem.sample_initial_states(3, "test", np.random.default_rng(4))
+    q0 = torch.cat([torch.zeros(1, 2, dtype=torch.float64), rest])
+    bounds = [[-3.0, 3.0], [-3.0, 3.0]]
+    short = direct_plan(problem, q0, iterations=30)
+    dp = dp_plan(problem, q0, bounds, iterations=30)
+    assert float(short[2][0]) == pytest.approx(1.0, abs=1e-9)
+    assert float(dp[2][0]) < 0.05 and bool(torch.isfinite(dp[2]).all())
+    alone = dp_plan(problem, q0[2:3], bounds, iterations=30)
+    torch.testing.assert_close(alone[1][0], dp[1][2], rtol=0, atol=1e-9)
+    assert bool((lower_plan(short, dp)[2] <= short[2]).all())
+    net = HamiltonianNet(2)
+    net.set_scales(q_shift=torch.tensor([0.5, -1.0]), q_scale=torch.tensor([2.0, 0.1]))
+    want = [[0.5 - DP_SCALES * 2.0, 0.5 + DP_SCALES * 2.0]]
+    want.append([-1.0 - DP_SCALES * 0.1, -1.0 + DP_SCALES * 0.1])
+    np.testing.assert_allclose(dp_bounds(net), want, rtol=1e-6)
+
+
+def test_the_dp_start_acts_only_and_needs_a_2d_state_and_a_scalar_control(monkeypatch):
+    """``act_direct_dp``: ``predict``'s plan adds the DP start (over the model's scales, the
+    acting iterations and polish), ``learn``'s plans never do, so the trained weights are
+    those without it; on a problem without a 2-D state and a scalar control it is refused
+    with the fix, and a non-bool is refused."""
+    import pmp_agents.controllers as controllers
+
+    calls = []
+
+    def recording(learned, q0, bounds, iterations, polish_iters=0, gauss_newton=0):
+        calls.append((len(bounds), int(iterations), int(polish_iters), int(gauss_newton)))
+        return dp_plan(learned, q0, bounds, iterations, polish_iters, gauss_newton)
+
+    monkeypatch.setattr(controllers, "dp_plan", recording)
+    action = _acting_only_option({}, {"act_direct_dp": True}, calls)
+    assert calls == [(2, 10, 3, 2)] and np.all(np.isfinite(action))
+    with pytest.raises(ValueError, match="act_direct_dp plans on a grid of a 2-D state"):
+        NeuralPMP("LQR-n4", seed=0, control_mode="direct_lqr", act_direct_dp=True)
+    with pytest.raises(ValueError, match="act_direct_dp must be True or False"):
+        NeuralPMP("LQR-n2", seed=0, control_mode="direct_lqr", act_direct_dp=1)
 
 
 def test_lqr_gains_of_an_exact_linear_model_are_the_riccati_gains(lqr):
@@ -523,6 +586,19 @@ def test_learn_plans_from_one_start_and_predict_with_act_direct_restarts(monkeyp
     assert calls == [(3, 2, 4)]
     with pytest.raises(ValueError, match="act_direct_search must be an integer >= 0"):
         _tiny_direct(1, 0, act_direct_search=-1)
+
+
+def _acting_only_option(base: dict, option: dict, calls: list) -> np.ndarray:
+    """Train ``_tiny_direct(3, 2, **base)`` with and without the acting ``option``: no call
+    is recorded in ``learn`` and the trained weights are the same; return the optioned
+    model's first action on two states (``predict``, which makes the recorded calls)."""
+    plain = _tiny_direct(3, 2, **base).learn()
+    model = _tiny_direct(3, 2, **base, **option).learn()
+    assert calls == []
+    for name, value in plain.policy.state_dict().items():
+        torch.testing.assert_close(model.policy.state_dict()[name], value, rtol=0, atol=0)
+    obs = np.array([[0.5, -0.3], [0.1, 0.2]], dtype=np.float32)
+    return model.predict(obs, episode_start=np.ones(2, dtype=bool), deterministic=True)[0]
 
 
 def _tiny_direct(starts, gauss_newton, **kw):
