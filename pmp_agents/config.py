@@ -212,6 +212,16 @@ class NeuralPMPConfig:
         test states and +0.26 % with this start, in about 3× the plan time. The models
         ``learn`` makes there are not yet accurate enough for it to matter (session 35,
         ``docs/neural_pmp_generality.md``).
+    :param refine_dp: ``direct_lqr``, problems with a 2-D state and a scalar control
+        (use it with ``act_direct_dp=True``): ``learn`` fits the model where the grid DP
+        start plans. Before the final fit, ``f`` at ``161 · 61`` states uniform in the DP
+        start's box (the model's state shift ± 3 scales), two controls each as the local
+        samples (counted, kept in the local memory); the refine rounds' plans take the DP
+        start too; and the final fit and the rounds validate with the acting planner (the
+        kept phase-1 model once more, counted), as under ``refine_search``. Where the train
+        states are narrower than the states to control (``MountainCarLong-cont``: half the
+        test states' positions), plans from them alone never query where the far states'
+        paths go (session 36).
     :param refine_search: ``direct_lqr``: bang-bang schedules of the refine rounds' search
         (0: none). Each round then also rolls out the true system (counted) from
         ``plan_queries`` more train states along two control sequences per state, the
@@ -287,6 +297,7 @@ class NeuralPMPConfig:
     act_direct_search_sets: int = 0
     act_direct_search_iterations: int = 150
     act_direct_dp: bool = False
+    refine_dp: bool = False
     refine_search: int = 0
     solver: str = "rk4"
     solver_method: str | None = None
@@ -396,10 +407,9 @@ class NeuralPMPConfig:
                 "act_sweep_substeps must be a positive integer or None; received "
                 f"{self.act_sweep_substeps!r}."
             )
-        if not isinstance(self.act_direct_dp, bool):
-            raise ValueError(
-                f"act_direct_dp must be True or False; received {self.act_direct_dp!r}."
-            )
+        for name in ("act_direct_dp", "refine_dp"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False; received {getattr(self, name)!r}.")
         if self.act_direct_search_sets > 0 and self.act_direct_search == 0:
             raise ValueError(
                 f"act_direct_search_sets={self.act_direct_search_sets} draws its starts from "

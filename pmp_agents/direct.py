@@ -30,8 +30,8 @@ import torch
 from pmp_agents.envs import ControlProblem, ilqr
 
 __all__ = [
-    "direct_plan", "dp_bounds", "dp_plan", "long_search_plan", "lower_plan", "lqr_gains",
-    "model_problem", "require_learned_dynamics",
+    "direct_plan", "dp_bounds", "dp_box_states", "dp_plan", "long_search_plan", "lower_plan",
+    "lqr_gains", "model_problem", "require_learned_dynamics",
 ]  # fmt: skip
 
 
@@ -200,6 +200,20 @@ def dp_bounds(hamiltonian) -> list[list[float]]:
     return [[float(s - DP_SCALES * c), float(s + DP_SCALES * c)] for s, c in zip(shift, scale)]
 
 
+#: the grid DP start's cells (the oracle's :func:`~pmp_agents.baselines.oracle.grid_dp_controls`)
+DP_CELLS = (161, 61)
+
+
+def dp_box_states(hamiltonian, generator: torch.Generator | None = None) -> torch.Tensor:
+    """``refine_dp``'s query states ``[161 · 61, 2]``: one per cell of the grid DP start,
+    uniform in :func:`dp_bounds` of ``hamiltonian`` (the box the DP start plans over).
+    Evaluates nothing."""
+    bounds = torch.tensor(dp_bounds(hamiltonian), dtype=torch.float64)
+    cells = DP_CELLS[0] * DP_CELLS[1]
+    unit = torch.rand(cells, 2, dtype=torch.float64, generator=generator)
+    return bounds[:, 0] + (bounds[:, 1] - bounds[:, 0]) * unit
+
+
 def dp_plan(
     learned: ControlProblem,
     q0: torch.Tensor,
@@ -217,7 +231,7 @@ def dp_plan(
     no evaluation of the true ``f``. Same return as :func:`direct_plan`."""
     from pmp_agents.baselines.oracle import grid_dp_controls  # the oracle imports the envs
 
-    init = grid_dp_controls(learned, q0.to(torch.float64), bounds)[None]
+    init = grid_dp_controls(learned, q0.to(torch.float64), bounds, DP_CELLS)[None]
     return _solve(learned, q0, [], init, iterations, polish_iters, gauss_newton)
 
 

@@ -37,7 +37,16 @@ from pmp_agents._sb3_common import (
 )
 from pmp_agents.config import CONTROL_MODES, PRESETS, NeuralPMPConfig, make_config
 from pmp_agents.controllers import make_controller
-from pmp_agents.direct import direct_plan, model_problem, search_controls
+from pmp_agents.direct import (
+    DP_CELLS,
+    direct_plan,
+    dp_bounds,
+    dp_box_states,
+    dp_plan,
+    lower_plan,
+    model_problem,
+    search_controls,
+)
 from pmp_agents.envs import ENV_IDS, ControlProblem, resolve_problem
 from pmp_agents.envs.access import AccessCounts, SystemAccess
 from pmp_agents.evaluation import closed_loop_policy
@@ -332,6 +341,7 @@ class NeuralPMP(BaseAlgorithm):
             self._problem = resolve_problem(spec["spec_id"], **spec["config"])
         pb = self._problem
         n = pb.state_dim
+        self._check_refine_dp(pb)
         if self.observation_space.shape not in ((n,), (n + 1,)):
             raise ValueError(
                 f"observation shape {self.observation_space.shape} does not match the problem's "
@@ -563,12 +573,13 @@ class NeuralPMP(BaseAlgorithm):
         return self._forward
 
     def _plan_nodes(
-        self, q0: torch.Tensor, acting: bool = False
+        self, q0: torch.Tensor, acting: bool = False, dp: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(q̂ [B, N, n], û [B, N, m])``: the plans from ``q0`` (where the plan queries
         evaluate ``f``): the direct plans under ``direct_lqr`` (20 L-BFGS iterations; with
         ``acting``, the acting plan's iterations and polish, and the controller's starts: one
-        inside :meth:`_learning_plans`), else the acting sweep's extremals with the acting net's
+        inside :meth:`_learning_plans`; with ``acting`` and ``dp`` also the grid DP start,
+        :func:`~pmp_agents.direct.dp_plan`), else the acting sweep's extremals with the acting net's
         minimiser along them."""
         q0 = torch.as_tensor(q0, dtype=torch.float64)
         cfg = self.config
@@ -583,10 +594,11 @@ class NeuralPMP(BaseAlgorithm):
                 if acting
                 else (_QUERY_ITERATIONS, 0, 1, 0, 0)
             )  # fmt: skip
-            states, controls, _ = direct_plan(
-                learned, q0, its, polish, starts, gauss_newton, search
-            )
-            return states[:, :-1], controls
+            plan = direct_plan(learned, q0, its, polish, starts, gauss_newton, search)
+            if acting and dp:  # the refine rounds under refine_dp
+                bounds = dp_bounds(self.policy.acting_hamiltonian)
+                plan = lower_plan(plan, dp_plan(learned, q0, bounds, its, polish, gauss_newton))
+            return plan[0][:, :-1], plan[1]
         q_hat, p_hat, _, _ = self.plan_extremal(q0)
         h = self.policy.acting_hamiltonian
         flat_q, flat_p = q_hat.reshape(-1, q_hat.shape[-1]), p_hat.reshape(-1, p_hat.shape[-1])
@@ -720,15 +732,24 @@ class NeuralPMP(BaseAlgorithm):
         ``keep_best`` (``kept_cost``: the kept checkpoint's validation J) the fitted model is
         validated once (counted) and kept only if its J is lower; under
         :meth:`_refine_searching` both J are the acting planner's (the kept model's again,
-        counted). Return the callback's "go on" and the kept model's validation J."""
-        if len(data.local) == 0:  # local_samples = plan_queries = 0: nothing to fit on
-            return True, kept_cost
-        acting = self._refine_searching()
+        counted). Under ``refine_dp`` ``f`` is first queried over the grid DP start's box
+        (:func:`~pmp_agents.direct.dp_box_states`, two controls per state as the local
+        samples, counted and kept). Return the callback's "go on" and the kept model's
+        validation J."""
+        acting = self._acting_validations()
         if acting and kept_cost is not None:  # the kept model's J as predict plans (counted)
             before = self._counts.total
             kept_cost = self._validation_cost(acting=True)
             if not advance_timesteps(self, callback, self._counts.total - before):
                 return False, kept_cost
+        if self.config.refine_dp:  # f over the grid DP start's box (counted, kept)
+            before = self._counts.total
+            states = dp_box_states(self.policy.acting_hamiltonian)
+            self.logger.record("train/dp_box_nodes", float(data.push_local(states, keep=True)))
+            if not advance_timesteps(self, callback, self._counts.total - before):
+                return False, kept_cost
+        if len(data.local) == 0:  # local_samples = plan_queries = 0: nothing to fit on
+            return True, kept_cost
         h = self.policy.hamiltonian
         kept = copy.deepcopy(h.state_dict())
         self.logger.record("train/loss_final_fit", data.final_fit(h, steps))
@@ -758,7 +779,7 @@ class NeuralPMP(BaseAlgorithm):
             pick = self._pool[torch.randint(0, self._pool.shape[0], (self.config.plan_queries,))]
             before = self._counts.total
             with self._learning_plans():
-                q_plan, u_plan = self._plan_nodes(pick, acting=True)
+                q_plan, u_plan = self._plan_nodes(pick, acting=True, dp=self.config.refine_dp)
             stored = data.push_plan(q_plan, u_plan, keep=True) + self._search_rollouts(data)
             self.logger.record("train/refine_nodes", float(stored))
             if not advance_timesteps(self, callback, self._counts.total - before):
@@ -769,7 +790,7 @@ class NeuralPMP(BaseAlgorithm):
             if kept_cost is None:  # no keep_best: the last refit stays
                 continue
             before = self._counts.total
-            j = self._validation_cost(self._refine_searching())
+            j = self._validation_cost(self._acting_validations())
             go_on = advance_timesteps(self, callback, self._counts.total - before)
             lower = math.isfinite(j) and j < kept_cost
             if lower:
@@ -794,6 +815,27 @@ class NeuralPMP(BaseAlgorithm):
         ``u = 0`` alone (the acrobot, session 32); ``docs/neural_pmp_generality.md``."""
         cfg = self.config
         return cfg.control_mode == "direct_lqr" and cfg.refine_search > 0
+
+    def _check_refine_dp(self, problem: ControlProblem) -> None:
+        """Refuse ``refine_dp`` (with the fix) outside ``direct_lqr`` and on a problem without
+        a 2-D state and a scalar control (the grid DP start's)."""
+        cfg = self.config
+        dims = (problem.state_dim, problem.control_dim)
+        if cfg.refine_dp and (cfg.control_mode != "direct_lqr" or dims != (2, 1)):
+            raise ValueError(
+                "refine_dp fits the model where the grid DP start plans, which needs "
+                "control_mode='direct_lqr' and a 2-D state with a scalar control; received "
+                f"control_mode={cfg.control_mode!r} and {type(problem).__name__} with state_dim "
+                f"{dims[0]} and control_dim {dims[1]}. To fix, pass refine_dp=False (the "
+                "default), or control_mode='direct_lqr' on such a problem."
+            )
+
+    def _acting_validations(self) -> bool:
+        """Whether the final fit and the refine rounds validate with the acting planner (and
+        the kept phase-1 model once more): under ``refine_search`` and ``refine_dp``, whose
+        data go where the acting plan's search or DP start plans."""
+        cfg = self.config
+        return self._refine_searching() or (cfg.refine_dp and cfg.control_mode == "direct_lqr")
 
     def _search_rollouts(self, data) -> int:
         """``refine_search``: true rollouts (counted) from ``plan_queries`` train states along
@@ -822,16 +864,18 @@ class NeuralPMP(BaseAlgorithm):
     def _closing_cost(self) -> int:
         """Counted evaluations after phase 1's loop and its last validation, at most: the
         final fit's validation and each refine round's plan nodes and validation (with
-        ``refine_search`` also the search's rollouts and nodes, and the kept model's J
-        again)."""
+        ``refine_search`` also the search's rollouts and nodes; with it and ``refine_dp`` the
+        kept model's J again; with ``refine_dp`` the DP box's queries)."""
         cfg, rounds = self.config, self._refine_rounds()
         acc = self._access
         plan = cfg.plan_queries * acc.num_steps
         validations = 1 + rounds
         if self._refine_searching():
             plan *= 3 + 2 * acc.evaluations_per_step  # the search's rollouts and their nodes
-            validations += 1  # the kept model's J as predict plans
-        return validations * self._final_check() * self._evaluation_cost() + rounds * plan
+        validations += self._acting_validations()  # the kept model's J as predict plans
+        fits = cfg.final_fit_steps != 0 and hasattr(self.policy.hamiltonian, "parts")
+        box = 2 * DP_CELLS[0] * DP_CELLS[1] * (cfg.refine_dp and fits)  # refine_dp's box
+        return validations * self._final_check() * self._evaluation_cost() + rounds * plan + box
 
     def _refine_rounds(self) -> int:
         """Refine rounds after the final fit: :meth:`NeuralPMPConfig.refine`, where there are

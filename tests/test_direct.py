@@ -288,6 +288,66 @@ def test_the_dp_start_acts_only_and_needs_a_2d_state_and_a_scalar_control(monkey
         NeuralPMP("LQR-n2", seed=0, control_mode="direct_lqr", act_direct_dp=1)
 
 
+def test_refine_dp_queries_the_dp_box_plans_the_rounds_with_the_dp_start_and_counts_it(
+    monkeypatch, tmp_path
+):
+    """``refine_dp``: before the final fit ``f`` at ``161 · 61`` states uniform in the DP
+    start's box, two controls each (counted, kept in the local memory); the refine round's
+    plan adds the DP start (the acting iterations and polish); the kept model is validated
+    once more by the acting planner. So ``2 · 161 · 61`` evaluations and one validation more
+    than with ``act_direct_dp`` alone, as the budget estimate says. Refused outside
+    ``direct_lqr``, on other dimensions and for a non-bool; a saved model loads with
+    ``act_direct_dp=False``."""
+    import pmp_agents.direct as direct
+    import pmp_agents.neural_pmp as neural_pmp
+    import pmp_agents.training.tuples as tuples
+
+    cells = (21, 11)  # a coarser grid than DP_CELLS, for the test's time
+    monkeypatch.setattr(direct, "DP_CELLS", cells)
+    monkeypatch.setattr(neural_pmp, "DP_CELLS", cells)
+    planned, boxes = [], []
+
+    def recording(learned, q0, bounds, iterations, polish_iters=0, gauss_newton=0):
+        planned.append((q0.shape[0], int(iterations), int(polish_iters), int(gauss_newton)))
+        return dp_plan(learned, q0, bounds, iterations, polish_iters, gauss_newton)
+
+    original = tuples.TupleData.push_local
+
+    def pushing(self, q, keep=False):
+        if keep:
+            boxes.append((q.detach().clone(), dp_bounds(self.policy.acting_hamiltonian)))
+        return original(self, q, keep)
+
+    monkeypatch.setattr(neural_pmp, "dp_plan", recording)
+    monkeypatch.setattr(tuples.TupleData, "push_local", pushing)
+    plain = _tiny_direct(1, 0, act_direct_dp=True)
+    plain_estimate = plain._forward_estimate(plain.config.forward_iterations)
+    plain.learn()
+    assert planned == [] and boxes == []
+    model = _tiny_direct(1, 0, act_direct_dp=True, refine_dp=True)
+    estimate = model._forward_estimate(model.config.forward_iterations)
+    model.learn()
+    assert planned == [(model.config.plan_queries, 10, 3, 0)]
+    ((states, bounds),) = boxes
+    assert states.shape == (cells[0] * cells[1], 2)
+    for k, (lo, hi) in enumerate(bounds):
+        assert lo < float(states[:, k].min()) and float(states[:, k].max()) < hi
+    assert len(model._forward.data.local) >= 2 * states.shape[0]
+    extra = 2 * states.shape[0] + model._evaluation_cost()
+    assert model.num_timesteps == plain.num_timesteps + extra
+    assert estimate - plain_estimate == extra and model.num_timesteps <= estimate
+    with pytest.raises(ValueError, match="refine_dp fits the model where the grid DP start"):
+        NeuralPMP("LQR-n2", seed=0, refine_dp=True)  # the sweep
+    with pytest.raises(ValueError, match="LQRn4Problem with state_dim 4 and control_dim 2"):
+        NeuralPMP("LQR-n4", seed=0, control_mode="direct_lqr", refine_dp=True)
+    with pytest.raises(ValueError, match="refine_dp must be True or False"):
+        NeuralPMP("LQR-n2", seed=0, control_mode="direct_lqr", refine_dp=1)
+    path = tmp_path / "refine_dp.zip"
+    model.save(path)
+    quick = NeuralPMP.load(path, act_direct_dp=False)  # acting without the DP start
+    assert quick.config.refine_dp and not quick._controller.dp
+
+
 def test_lqr_gains_of_an_exact_linear_model_are_the_riccati_gains(lqr):
     """For a linear-quadratic problem the gains do not depend on the plan, and the RK4 map's
     linearisation and cost Hessians give the zero-order-hold Riccati gains to RK4 accuracy."""

@@ -141,10 +141,11 @@ class TupleData:
             cols["hq"] = torch.einsum("bnk,bn->bk", f_q, p) + l_q
         return self.memory.push(**cols)
 
-    def push_local(self, q: torch.Tensor) -> int:
+    def push_local(self, q: torch.Tensor, keep: bool = False) -> int:
         """Query ``f`` at states ``q [B, n]`` with a uniform random control within the
         policy's ``control_span`` of the box point of least control cost, and at that point
-        (2 evaluations per state); return the number of tuples stored."""
+        (2 evaluations per state); return the number of tuples stored. ``keep`` as in
+        :meth:`push_plan` (``refine_dp``'s box)."""
         q = q.detach()
         q = q[self._bounded(q)]
         if q.shape[0] == 0:
@@ -159,6 +160,7 @@ class TupleData:
         anchor = torch.cat([torch.zeros(q.shape[0]), torch.ones(q.shape[0])]).to(q.dtype)
         f = self.access.dynamics(qq, uu)
         l_val = self.access.running_cost(qq, uu).detach()
+        self._grow(keep, qq.shape[0])
         return self.local.push(q=qq, u=uu, f=f, l=l_val, anchor=anchor)
 
     def push_plan(self, q: torch.Tensor, u: torch.Tensor, keep: bool = False) -> int:
@@ -178,9 +180,13 @@ class TupleData:
         f = self.access.dynamics(q, u)
         l_val = self.access.running_cost(q, u).detach()
         anchor = torch.full((q.shape[0],), _PLAN_ROW, dtype=q.dtype)
-        if keep:
-            self.local.capacity = max(self.local.capacity, len(self.local) + q.shape[0])
+        self._grow(keep, q.shape[0])
         return self.local.push(q=q, u=u, f=f, l=l_val, anchor=anchor)
+
+    def _grow(self, keep: bool, rows: int) -> None:
+        """With ``keep``, grow the local memory so that pushing ``rows`` drops none."""
+        if keep:
+            self.local.capacity = max(self.local.capacity, len(self.local) + rows)
 
     # ------------------------------------------------------------------ losses
     def _scales(self) -> dict[str, torch.Tensor]:
