@@ -578,7 +578,7 @@ def test_refine_rounds_plan_from_the_latest_refit_keep_their_nodes_and_stop_afte
     monkeypatch.setattr(
         model,
         "_plan_nodes",
-        lambda q0, acting=False: planned.append(snapshot()) or plan_nodes(q0, acting),
+        lambda q0, acting=False, dp=False: planned.append(snapshot()) or plan_nodes(q0, acting, dp),
     )
     monkeypatch.setattr(
         data, "push_plan", lambda q, u, keep=False: stored.append(keep) or push_plan(q, u, keep)
