@@ -221,7 +221,9 @@ class NeuralPMPConfig:
         kept phase-1 model once more, counted), as under ``refine_search``. Where the train
         states are narrower than the states to control (``MountainCarLong-cont``: half the
         test states' positions), plans from them alone never query where the far states'
-        paths go (session 36).
+        paths go. There, with ``refine_rounds=2``, seeds 0 / 1 are at +0.015 / +0.009 % on
+        200 test states (seed 0 was at +167 % without; session 36,
+        ``docs/neural_pmp_generality.md``).
     :param refine_search: ``direct_lqr``: bang-bang schedules of the refine rounds' search
         (0: none). Each round then also rolls out the true system (counted) from
         ``plan_queries`` more train states along two control sequences per state, the
