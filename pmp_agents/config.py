@@ -182,6 +182,11 @@ class NeuralPMPConfig:
         A non-convex problem's plan from one start ends in a local minimum on some states: on
         the cart-pole swing-up (64 validation states, the session-24 models of seeds 0 / 1)
         1 / 4 / 6 starts give +7.1 / +1.2 / +0.4 % and +8.4 / +1.7 / +1.0 % against the oracle.
+        None: 6, or 0 with ``act_direct_dp``; 0 (only with ``act_direct_dp``) runs no short plan
+        (``u = 0``, the random and the search starts), the DP start alone. On
+        ``MountainCarLong-cont`` (the session-36 models of seeds 0 / 1, 50 validation states)
+        the DP start's plan had the lower cost on the model on every state against 6 starts
+        and against ``u = 0``, and the 6 starts took 71 / 69 % of the plan time (session 37).
     :param act_direct_search: ``direct_lqr``: bang-bang schedules of the acting plan's search
         start (:func:`~pmp_agents.direct.search_controls`: per state the cheapest of them on
         the learned model, one more start beside the others; 0: none). Acting only, like
@@ -293,7 +298,7 @@ class NeuralPMPConfig:
     act_replan_interval: int | None = None
     act_direct_iterations: int = 10
     act_direct_polish: int = 120
-    act_direct_restarts: int = 6
+    act_direct_restarts: int | None = None
     act_direct_gauss_newton: int = 20
     act_direct_search: int = 0
     act_direct_search_sets: int = 0
@@ -323,6 +328,13 @@ class NeuralPMPConfig:
         if self.n_validation_states is not None:
             return self.n_validation_states
         return min(32, max(8, 2048 // max(int(num_steps), 1)))
+
+    def direct_restarts(self) -> int:
+        """Starts of the short acting plan under ``direct_lqr``: ``act_direct_restarts``, or for
+        None 6, and 0 (the grid DP start alone) with ``act_direct_dp``."""
+        if self.act_direct_restarts is not None:
+            return self.act_direct_restarts
+        return 0 if self.act_direct_dp else 6
 
     def replan_interval(self, num_steps: int) -> int:
         """Re-planning interval at ``num_steps`` control steps: ``act_replan_interval``, or
@@ -376,7 +388,6 @@ class NeuralPMPConfig:
             "n_train_states", "batch_size", "hamiltonian_batch_size", "gradient_steps",
             "buffer_size", "search_interval", "eval_interval",
             "substeps", "act_sweep_iterations", "act_control_nodes", "act_direct_iterations",
-            "act_direct_restarts",
         )  # fmt: skip
         non_negative = (
             "nodes_per_flow", "local_samples", "plan_queries", "forward_iterations",
@@ -389,7 +400,9 @@ class NeuralPMPConfig:
                 value = getattr(self, name)
                 if isinstance(value, bool) or not isinstance(value, int) or value < low:
                     raise ValueError(f"{name} must be an integer >= {low}; received {value!r}.")
-        for name in ("final_fit_steps", "refine_rounds", "act_replan_interval"):
+        for name in (
+            "final_fit_steps", "refine_rounds", "act_replan_interval", "act_direct_restarts",
+        ):  # fmt: skip
             value = getattr(self, name)
             if value is not None and (
                 isinstance(value, bool) or not isinstance(value, int) or value < 0
@@ -412,6 +425,12 @@ class NeuralPMPConfig:
         for name in ("act_direct_dp", "refine_dp"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False; received {getattr(self, name)!r}.")
+        if self.act_direct_restarts == 0 and not self.act_direct_dp:
+            raise ValueError(
+                "act_direct_restarts=0 leaves the acting plan only the grid DP start, and "
+                "act_direct_dp is False. To fix, pass act_direct_restarts >= 1 (or None: 6) or "
+                "act_direct_dp=True."
+            )
         if self.act_direct_search_sets > 0 and self.act_direct_search == 0:
             raise ValueError(
                 f"act_direct_search_sets={self.act_direct_search_sets} draws its starts from "

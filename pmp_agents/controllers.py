@@ -26,6 +26,7 @@ the model's control).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 
@@ -428,7 +429,8 @@ class DirectLQR:
     :param problem: the declared problem (costs, box, grid; never its ``f``).
     :param iterations: L-BFGS iterations of each plan.
     :param polish: iterations of the box-constrained DDP after them, at most.
-    :param restarts: starts of each plan (:func:`~pmp_agents.direct.direct_plan`).
+    :param restarts: starts of each short plan (:func:`~pmp_agents.direct.direct_plan`; 0, only
+        with ``dp``: no short plan, the DP start alone).
     :param gauss_newton: how many of the polish's first iterations are Gauss-Newton (Newton
         after them).
     :param search: bang-bang schedules of each plan's search start (0: none).
@@ -455,6 +457,10 @@ class DirectLQR:
                 f"{problem.control_dim}. To fix, pass act_direct_dp=False (the default) or use "
                 "act_direct_search for a global start in higher dimensions."
             )
+        if int(restarts) < (0 if dp else 1):
+            raise ValueError(
+                f"restarts must be >= 1 (>= 0 with dp, the DP start alone); received {restarts!r}."
+            )
         self.dp = bool(dp)
         self.policy, self.problem, self.iterations = policy, problem, int(iterations)
         self.polish, self.restarts = int(polish), int(restarts)
@@ -476,27 +482,23 @@ class DirectLQR:
         ``q0`` at ``t_{k0}`` (the short plan, and the long search and the DP start where
         they are on)."""
         learned = model_problem(self.problem, self.policy.acting_hamiltonian, k0)
-        plan = direct_plan(
-            learned, q0, self.iterations, self.polish, self.restarts, self.gauss_newton,
-            self.search,
-        )  # fmt: skip
+        plans = []
+        if self.restarts > 0:  # the short plan (0 only with the DP start)
+            plans.append(direct_plan(
+                learned, q0, self.iterations, self.polish, self.restarts, self.gauss_newton,
+                self.search,
+            ))  # fmt: skip
         if self.search > 0 and self.search_sets > 0:
-            plan = lower_plan(
-                plan,
-                long_search_plan(
-                    learned, q0, self.search, self.search_sets, self.search_iterations,
-                    self.polish, self.gauss_newton,
-                ),
-            )  # fmt: skip
+            plans.append(long_search_plan(
+                learned, q0, self.search, self.search_sets, self.search_iterations,
+                self.polish, self.gauss_newton,
+            ))  # fmt: skip
         if self.dp:
             bounds = dp_bounds(self.policy.acting_hamiltonian)
-            plan = lower_plan(
-                plan,
-                dp_plan(
-                    learned, q0, bounds, self.iterations, self.polish, self.gauss_newton
-                ),
-            )  # fmt: skip
-        return plan
+            plans.append(
+                dp_plan(learned, q0, bounds, self.iterations, self.polish, self.gauss_newton)
+            )
+        return functools.reduce(lower_plan, plans)
 
     def plan(self, q0: torch.Tensor, k0: int = 0):
         """``(x̂ [B, N−k0+1, n], û [B, N−k0, m], K [B, N−k0, m, n], Ĵ [B])`` from ``q0`` at
@@ -536,7 +538,7 @@ def make_controller(
     if mode == "direct_lqr":
         return DirectLQR(
             policy, problem, cfg.act_direct_iterations, cfg.act_direct_polish,
-            cfg.act_direct_restarts, cfg.act_direct_gauss_newton, cfg.act_direct_search,
+            cfg.direct_restarts(), cfg.act_direct_gauss_newton, cfg.act_direct_search,
             cfg.act_direct_search_sets, cfg.act_direct_search_iterations, cfg.act_direct_dp,
         )  # fmt: skip
     midpoint = mode.endswith("_midpoint")

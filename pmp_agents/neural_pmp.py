@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import functools
 import io
 import math
 import pathlib
@@ -579,8 +580,8 @@ class NeuralPMP(BaseAlgorithm):
         evaluate ``f``): the direct plans under ``direct_lqr`` (20 L-BFGS iterations; with
         ``acting``, the acting plan's iterations and polish, and the controller's starts: one
         inside :meth:`_learning_plans`; with ``acting`` and ``dp`` also the grid DP start,
-        :func:`~pmp_agents.direct.dp_plan`), else the acting sweep's extremals with the acting net's
-        minimiser along them."""
+        :func:`~pmp_agents.direct.dp_plan`, alone where the controller has 0 starts), else
+        the acting sweep's extremals with the acting net's minimiser along them."""
         q0 = torch.as_tensor(q0, dtype=torch.float64)
         cfg = self.config
         if cfg.control_mode == "direct_lqr":
@@ -594,10 +595,16 @@ class NeuralPMP(BaseAlgorithm):
                 if acting
                 else (_QUERY_ITERATIONS, 0, 1, 0, 0)
             )  # fmt: skip
-            plan = direct_plan(learned, q0, its, polish, starts, gauss_newton, search)
-            if acting and dp:  # the refine rounds under refine_dp
+            dp = acting and dp  # the refine rounds under refine_dp
+            plans = []
+            if starts > 0 or not dp:  # the short plan (u = 0 at least, but beside the DP start)
+                plans.append(
+                    direct_plan(learned, q0, its, polish, max(starts, 1), gauss_newton, search)
+                )
+            if dp:
                 bounds = dp_bounds(self.policy.acting_hamiltonian)
-                plan = lower_plan(plan, dp_plan(learned, q0, bounds, its, polish, gauss_newton))
+                plans.append(dp_plan(learned, q0, bounds, its, polish, gauss_newton))
+            plan = functools.reduce(lower_plan, plans)
             return plan[0][:, :-1], plan[1]
         q_hat, p_hat, _, _ = self.plan_extremal(q0)
         h = self.policy.acting_hamiltonian
@@ -713,7 +720,11 @@ class NeuralPMP(BaseAlgorithm):
             go_on, kept_cost = self._final_fit(trainer.data, steps, kept_cost, callback)
             keep_going = keep_going and go_on
             keep_going = keep_going and self._refine(trainer.data, steps, kept_cost, callback)
-        if budget_ended and self._iterations["forward"] <= cfg.warmup_iterations:
+        # refine_dp (direct_lqr only): the plans use h_θ alone (no P_φ) and its box and rounds
+        # query f where they plan, so a warm-up cut short is no loss (session 37: learn(160_000)
+        # on MountainCarLong-cont validates as the default budget does)
+        cut_short = budget_ended and self._iterations["forward"] <= cfg.warmup_iterations
+        if cut_short and not cfg.refine_dp:
             self._warn_warmup_not_done(
                 budget, self.num_timesteps - steps_at_start,
                 self._counts.rollout_evaluations - rollouts_at_start, needed,

@@ -288,6 +288,83 @@ def test_the_dp_start_acts_only_and_needs_a_2d_state_and_a_scalar_control(monkey
         NeuralPMP("LQR-n2", seed=0, control_mode="direct_lqr", act_direct_dp=1)
 
 
+def test_beside_the_dp_start_the_acting_plan_runs_no_short_plan_unless_asked(monkeypatch, tmp_path):
+    """``act_direct_restarts=None`` (the default) is 6 starts, or 0 with ``act_direct_dp``: the
+    acting plan is then the DP start's alone (``predict`` and the refine rounds' acting plans
+    call no ``direct_plan``; chosen on MountainCarLong-cont's validation states, session 37),
+    an explicit count keeps the short plan beside it, and 0 without the DP start is refused
+    with the fix. The plans ``learn`` validates with from ``u = 0`` keep their one start."""
+    import pmp_agents.controllers as controllers
+    import pmp_agents.neural_pmp as neural_pmp
+
+    assert NeuralPMPConfig().direct_restarts() == 6
+    assert NeuralPMPConfig(act_direct_dp=True).direct_restarts() == 0
+    assert NeuralPMPConfig(act_direct_dp=True, act_direct_restarts=2).direct_restarts() == 2
+    with pytest.raises(ValueError, match="act_direct_restarts=0 leaves the acting plan only"):
+        NeuralPMPConfig(act_direct_restarts=0).validate()
+    short, grid = [], []
+
+    def short_rec(learned, q0, iterations, polish_iters=0, restarts=1, gauss_newton=0, search=0):
+        short.append(int(restarts))
+        return direct_plan(learned, q0, iterations, polish_iters, restarts, gauss_newton, search)
+
+    def grid_rec(learned, q0, bounds, iterations, polish_iters=0, gauss_newton=0):
+        grid.append(q0.shape[0])
+        return dp_plan(learned, q0, bounds, iterations, polish_iters, gauss_newton)
+
+    for module in (controllers, neural_pmp):
+        monkeypatch.setattr(module, "direct_plan", short_rec)
+        monkeypatch.setattr(module, "dp_plan", grid_rec)
+    model = _tiny_direct(None, 2, act_direct_dp=True).learn()
+    assert model._controller.restarts == 0 and short and set(short) == {1} and grid == []
+    short.clear()
+    obs = np.array([[0.5, -0.3], [0.1, 0.2]], dtype=np.float32)
+    action, _ = model.predict(obs, episode_start=np.ones(2, dtype=bool), deterministic=True)
+    assert short == [] and grid == [2]
+    h = model.policy.acting_hamiltonian
+    learned = model_problem(model._problem, h)
+    q0 = torch.as_tensor(obs, dtype=torch.float64)
+    want = dp_plan(learned, q0, dp_bounds(h), 10, 3, 2)[1][:, 0]
+    np.testing.assert_allclose(action, model._problem.clip_control(want).numpy(), atol=1e-6)
+    grid.clear()
+    model._plan_nodes(q0, acting=True, dp=True)  # a refine round's plans under refine_dp
+    assert short == [] and grid == [2]
+    model._plan_nodes(q0, acting=True, dp=False)  # under refine_search: u = 0 at least
+    assert short == [1] and grid == [2]
+    model.save(tmp_path / "m.zip")
+    both = NeuralPMP.load(tmp_path / "m.zip", act_direct_restarts=2)
+    short.clear(), grid.clear()
+    both.predict(obs, episode_start=np.ones(2, dtype=bool), deterministic=True)
+    assert short == [2] and grid == [2]
+
+
+def test_under_refine_dp_a_budget_that_ends_inside_the_warm_up_does_not_warn(monkeypatch):
+    """The warm-up warning says ``P_φ`` was not trained; the direct plans use ``h_θ`` alone and
+    ``refine_dp`` queries ``f`` where they plan (``learn(160_000)`` on MountainCarLong-cont
+    validated as the default budget, session 37), so under it the warning is not given."""
+    import warnings
+
+    import pmp_agents.direct as direct
+    import pmp_agents.neural_pmp as neural_pmp
+
+    cells = (21, 11)
+    monkeypatch.setattr(direct, "DP_CELLS", cells)
+    monkeypatch.setattr(neural_pmp, "DP_CELLS", cells)
+    kw = dict(
+        seed=0, control_mode="direct_lqr", forward_iterations=10_000, warmup_iterations=3,
+        eval_interval=2, backward_iterations=0, plan_queries=4, act_direct_iterations=5,
+        act_direct_polish=2, final_fit_steps=20, refine_rounds=0, act_direct_dp=True,
+    )  # fmt: skip
+    plain = NeuralPMP("LQR-n2", **kw)
+    with pytest.warns(UserWarning, match="inside the 3-iteration warm-up"):
+        plain.learn(plain._forward_estimate(2), phase="forward")
+    model = NeuralPMP("LQR-n2", refine_dp=True, **kw)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        model.learn(model._forward_estimate(2), phase="forward")
+    assert model._iterations["forward"] <= 3 and model.num_timesteps > 2 * cells[0] * cells[1]
+
+
 def test_refine_dp_queries_the_dp_box_plans_the_rounds_with_the_dp_start_and_counts_it(
     monkeypatch, tmp_path
 ):
@@ -433,7 +510,9 @@ def test_direct_lqr_predicts_from_its_plan_and_survives_save_load(tmp_path):
     assert loaded._controller.restarts == 6  # the default act_direct_restarts
     one = NeuralPMP.load(tmp_path / "m.zip", act_direct_restarts=1)
     assert one._controller.restarts == 1 and one.predict(obs)[0].shape == (3, m)
-    with pytest.raises(ValueError, match="act_direct_restarts must be an integer >= 1"):
+    with pytest.raises(ValueError, match="act_direct_restarts must be an integer >= 0 or None"):
+        NeuralPMP.load(tmp_path / "m.zip", act_direct_restarts=-1)
+    with pytest.raises(ValueError, match="act_direct_restarts=0 leaves the acting plan only"):
         NeuralPMP.load(tmp_path / "m.zip", act_direct_restarts=0)
     assert loaded._controller.gauss_newton == 20  # the default act_direct_gauss_newton
     with pytest.raises(ValueError, match="act_direct_gauss_newton must be an integer >= 0"):
