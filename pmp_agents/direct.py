@@ -62,14 +62,15 @@ def model_problem(problem: ControlProblem, hamiltonian, k0: int = 0) -> ControlP
     if not 0 <= int(k0) < grid.size - 1:
         raise ValueError(f"k0 must be in 0..{grid.size - 2}; received {k0}.")
     tail = grid[int(k0) :] - grid[int(k0)]
-    dtype = next(hamiltonian.parameters()).dtype
 
     def dynamics(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        a, b = hamiltonian.dynamics_parts(q.to(dtype))
+        dtype = next(self._net.parameters()).dtype
+        a, b = self._net.dynamics_parts(q.to(dtype))
         return (a + torch.bmm(b, u.to(dtype).unsqueeze(-1)).squeeze(-1)).to(q.dtype)
 
     def dynamics_jacobian_u(self, q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return hamiltonian.dynamics_parts(q.to(dtype))[1].to(q.dtype)
+        dtype = next(self._net.parameters()).dtype
+        return self._net.dynamics_parts(q.to(dtype))[1].to(q.dtype)
 
     base = type(problem)
     attrs = {
@@ -79,7 +80,21 @@ def model_problem(problem: ControlProblem, hamiltonian, k0: int = 0) -> ControlP
     }
     learned = copy.copy(problem)
     learned.__class__ = type(f"Learned{base.__name__}", (base,), attrs)
+    learned._net = hamiltonian
     return learned
+
+
+def _float32_model(learned: ControlProblem) -> ControlProblem:
+    """A copy of the :func:`model_problem` ``learned`` whose net runs in float32 (states, controls,
+    the integrator and the costs stay float64); any other problem as it is. The grid DP start
+    evaluates the net ``161 · 61 · 11`` times per RK4 stage: float32 is about 2.5× faster there,
+    and the start is coarse (the plan from it is solved on the float64 model)."""
+    net = getattr(learned, "_net", None)
+    if net is None or next(net.parameters()).dtype == torch.float32:
+        return learned
+    coarse = copy.copy(learned)
+    coarse._net = copy.deepcopy(net).float()
+    return coarse
 
 
 #: seeds the fixed random starts of :func:`direct_plan`
@@ -225,13 +240,14 @@ def dp_plan(
     """The acting plan's grid DP start (``act_direct_dp``): backward dynamic programming on the
     model's own ``f`` over ``bounds`` (the oracle's
     :func:`~pmp_agents.baselines.oracle.grid_dp_controls`: 161 × 61 cells, 11 control levels),
-    its greedy controls rolled out on the model, then ``iterations`` L-BFGS iterations and the
+    its greedy controls rolled out on the model (both with the net in float32), then
+    ``iterations`` L-BFGS iterations (on the model as it is) and the
     polish. A global, coarse start: it picks the basin (how many swings) where starts from
     ``u = 0`` or random controls end in a local minimum. 2-D states and a scalar control only;
     no evaluation of the true ``f``. Same return as :func:`direct_plan`."""
     from pmp_agents.baselines.oracle import grid_dp_controls  # the oracle imports the envs
 
-    init = grid_dp_controls(learned, q0.to(torch.float64), bounds, DP_CELLS)[None]
+    init = grid_dp_controls(_float32_model(learned), q0.to(torch.float64), bounds, DP_CELLS)[None]
     return _solve(learned, q0, [], init, iterations, polish_iters, gauss_newton)
 
 

@@ -266,6 +266,36 @@ def test_the_dp_start_leaves_the_stationary_plan_and_its_box_is_the_models_scale
     np.testing.assert_allclose(dp_bounds(net), want, rtol=1e-6)
 
 
+def test_the_dp_grid_runs_the_net_in_float32_and_the_plan_is_solved_on_the_model():
+    """``dp_plan``'s grid DP and its greedy rollout evaluate a float32 copy of the net (about
+    2.5× faster there): its ``f̂`` is the model's to float32 rounding, the model's own net stays
+    float64, a problem without a net is used as it is, and the plan's ``Ĵ`` is the cost of its
+    controls on the float64 model."""
+    from pmp_agents.direct import _float32_model
+
+    model = NeuralPMP("LQR-n2", seed=0, control_mode="direct_lqr")
+    h = model.policy.acting_hamiltonian
+    assert next(h.parameters()).dtype == torch.float64
+    learned = model_problem(model._problem, h)
+    coarse = _float32_model(learned)
+    assert next(coarse._net.parameters()).dtype == torch.float32
+    assert learned._net is h and next(h.parameters()).dtype == torch.float64
+    q = torch.randn(64, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    u = torch.rand(64, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        exact, fast = learned.dynamics(q, u), coarse.dynamics(q, u)
+    assert fast.dtype == torch.float64
+    torch.testing.assert_close(fast, exact, rtol=1e-5, atol=1e-6)
+    assert (fast - exact).abs().max() > 0  # it is the float32 net
+    plain = _DoubleWell2()
+    assert _float32_model(plain) is plain and _float32_model(coarse) is coarse
+    q0 = q[:3] * 0.3
+    states, controls, cost = dp_plan(learned, q0, dp_bounds(h), iterations=5)
+    with torch.no_grad():
+        again = rollout(learned, q0, controls=controls)
+    torch.testing.assert_close(cost, again.total_cost, rtol=1e-10, atol=1e-12)
+
+
 def test_the_dp_start_acts_only_and_needs_a_2d_state_and_a_scalar_control(monkeypatch):
     """``act_direct_dp``: ``predict``'s plan adds the DP start (over the model's scales, the
     acting iterations and polish), ``learn``'s plans never do, so the trained weights are
