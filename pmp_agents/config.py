@@ -211,11 +211,12 @@ class NeuralPMPConfig:
         one more start of the acting plan from grid dynamic programming on the learned model
         (:func:`~pmp_agents.direct.dp_plan`, over the model's state shift ± 3 state scales),
         with the acting iterations and polish; per state the plan with the lower cost on the
-        model is kept. Acting only, like ``act_direct_restarts`` (with its exception). On
+        model is kept, and by default (``act_direct_restarts=None``) it is the acting plan's
+        only start. Acting only, like ``act_direct_restarts`` (with its exception). On
         ``MountainCarLong-cont`` the acting starts end in local minima of an accurate model:
         on a model refitted to the true ``f`` (a diagnosis) the acting plan is +72 % on 24
-        test states and +0.26 % with this start, in about 3× the plan time. The models
-        ``learn`` makes there are not yet accurate enough for it to matter (session 35,
+        test states and +0.26 % with this start (session 35); with ``refine_dp`` the models
+        ``learn`` makes are accurate enough for it (session 36,
         ``docs/neural_pmp_generality.md``).
     :param refine_dp: ``direct_lqr``, problems with a 2-D state and a scalar control
         (use it with ``act_direct_dp=True``): ``learn`` fits the model where the grid DP
@@ -226,9 +227,10 @@ class NeuralPMPConfig:
         kept phase-1 model once more, counted), as under ``refine_search``. Where the train
         states are narrower than the states to control (``MountainCarLong-cont``: half the
         test states' positions), plans from them alone never query where the far states'
-        paths go. There, with ``refine_rounds=2``, seeds 0 / 1 are at +0.015 / +0.009 % on
-        200 test states (seed 0 was at +167 % without; session 36,
-        ``docs/neural_pmp_generality.md``).
+        paths go. There, with ``refine_rounds=2``, seeds 0 / 1 / 2 are at +0.015 / +0.009 /
+        +0.070 % on 200 test states (seed 0 was at +167 % without; session 36); at
+        ``learn(160_000)`` seeds 0–4 are at −0.04 / +0.11 / +0.18 / +21.4 / +13.1 %, the last
+        two still improving at round 2 (session 37, ``docs/neural_pmp_generality.md``).
     :param refine_search: ``direct_lqr``: bang-bang schedules of the refine rounds' search
         (0: none). Each round then also rolls out the true system (counted) from
         ``plan_queries`` more train states along two control sequences per state, the
