@@ -721,8 +721,9 @@ class NeuralPMP(BaseAlgorithm):
             keep_going = keep_going and go_on
             keep_going = keep_going and self._refine(trainer.data, steps, kept_cost, callback)
         # refine_dp (direct_lqr only): the plans use h_θ alone (no P_φ) and its box and rounds
-        # query f where they plan, so a warm-up cut short is no loss (session 37: learn(160_000)
-        # on MountainCarLong-cont validates as the default budget does)
+        # query f where they plan, so the warning's "P_φ was not trained" does not apply
+        # (session 37, MountainCarLong-cont: at learn(160_000) seeds 0-2 validate as at the
+        # default budget; seeds 3 / 4 were not run at the default budget)
         cut_short = budget_ended and self._iterations["forward"] <= cfg.warmup_iterations
         if cut_short and not cfg.refine_dp:
             self._warn_warmup_not_done(
